@@ -175,32 +175,30 @@ def _run(args: argparse.Namespace) -> int:
 
 def execute(config: dict, method, digest: str, tasks: list, specs: list, out: Path, rerun_connect: str | None,
             progress: bool = True) -> int:
-    import envs
     import policies
     from envs.bridge import maniskill_assets
-    from envs.rollout import run_episode
     from simpler_scale.checkpoints import CheckpointNotFoundError
     from simpler_scale.results import ResultsStore, summary_markdown
-    from simpler_scale.runner import RunIdentity, run_local
+    from simpler_scale.runner import EpisodeWorker, RunIdentity, policy_settings, run_local
 
     assets = maniskill_assets()  # the folder ManiSkill is imported with, which every make_env of this run uses
     log.info("assets: %s (%s)", assets.path, assets.source)
     try:
-        policy = policies.load(config["policy"], config["checkpoint"], device=config["device"], dtype=config["dtype"],
-                               **config["policy_options"])
+        worker = EpisodeWorker(policy_settings(config), config["env"], config.get("batch_size", 1))
     except (CheckpointNotFoundError, policies.PolicyOptionError) as error:
         raise UsageError(str(error)) from None
-    identity = RunIdentity(policy=config["policy"], checkpoint=policy.checkpoint, method=config["method"],
+    identity = RunIdentity(policy=config["policy"], checkpoint=worker.policy.checkpoint, method=config["method"],
                            config_hash=digest, asset_source=assets.source)
     store = ResultsStore(out)
     from tqdm import tqdm
 
     with tqdm(total=len(specs), desc=f"{config['policy']} {config['method']}", unit="ep", disable=not progress,
               file=sys.stderr) as bar:
-        run_local(specs, tasks={t.name: t for t in tasks},
-                  make_env=lambda task: envs.make_env(task, **config["env"]),
-                  policy=policy, method=method, identity=identity, store=store, run_episode=run_episode,
-                  record=bool(config["record"]), rerun_connect=rerun_connect, progress=bar)
+        try:
+            run_local(specs, worker=worker, config=config, identity=identity, store=store,
+                      record=bool(config["record"]), rerun_connect=rerun_connect, progress=bar)
+        finally:
+            worker.close()
     print(summary_markdown(store.write_tables()), file=sys.stdout)
     log.info("results: %s", out)
     return 0

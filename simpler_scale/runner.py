@@ -1,7 +1,9 @@
-"""The evaluation loop: env + policy + method + recorder + results, one episode at a time.
+"""The evaluation loop: a driver that pulls pending episodes and workers that play them in lock-step batches.
 
-Episodes are planned as plain ``EpisodeSpec`` values and each one is decided by its spec alone (the sampler is
-seeded from task, episode id and seed), so a resumed or sharded run gives the same rows as an uninterrupted one.
+Episodes are planned as plain ``EpisodeSpec`` values and each one is decided by its spec alone (its method's
+generator is seeded from task, episode id and seed, and its uncertainty history is its own), so a resumed, sharded
+or batched run gives the same rows as an uninterrupted one-at-a-time run. Only the driver writes results: an
+``EpisodeWorker`` returns ``EpisodeResult``s and the driver appends their rows to the run's ``ResultsStore``.
 """
 
 from __future__ import annotations
@@ -10,7 +12,7 @@ import contextlib
 import logging
 import time
 import zlib
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -19,8 +21,7 @@ from typing import Any
 import numpy as np
 
 from simpler_scale.attention import AttentionMapCapture
-from simpler_scale.methods import DecodingMethod, StepTrace
-from simpler_scale.policy import Policy
+from simpler_scale.methods import StepTrace
 from simpler_scale.recording import EpisodeRecorder
 from simpler_scale.results import ResultsStore
 
@@ -54,6 +55,23 @@ class RunIdentity:
     asset_source: str
 
 
+@dataclass
+class StepRecord:
+    """One executed env step of an episode."""
+
+    step: int  # 0-based env step index
+    trace: StepTrace | None  # the model call that produced this step's action; None when served from a queue
+    action: np.ndarray  # (7,) executed env action
+    info: dict  # asdict(envs.StepInfo)
+
+
+@dataclass
+class EpisodeResult:
+    spec: EpisodeSpec
+    row: dict  # the episodes.jsonl row (ROW_COLUMNS of simpler_scale.results)
+    steps: list[StepRecord]  # one per executed env step, in order
+
+
 def plan_episodes(tasks: Iterable[Any], episodes: str, seeds: Iterable[int],
                   parse_episodes: Callable[[str, Any], list[int]]) -> list[EpisodeSpec]:
     """Task-major order (one env per task), then seed, then episode id."""
@@ -61,107 +79,188 @@ def plan_episodes(tasks: Iterable[Any], episodes: str, seeds: Iterable[int],
             for task in tasks for seed in seeds for episode_id in parse_episodes(episodes, task)]
 
 
-@dataclass
-class EpisodeClock:
-    """The policy's share of an episode's wall time (the env and the recorder keep their own), and its traces."""
-
-    policy: float = 0.0
-    traces: list[StepTrace] = field(default_factory=list)
-
-
-def _trace_summary(traces: list[StepTrace]) -> dict[str, float | None]:
-    us = [t.u for t in traces if t.u is not None]
-    return {
-        "u_mean": float(np.mean(us)) if us else None,
-        "u_max": float(np.max(us)) if us else None,
-        "gamma_mean": float(np.mean([t.gamma for t in traces])) if traces else None,
-        "model_calls": len(traces),
-    }
-
-
-def run_one_episode(env, policy: Policy, method: DecodingMethod, spec: EpisodeSpec, identity: RunIdentity,
-                    run_episode: Callable, recording_path: Path | None = None,
-                    rerun_connect: str | None = None) -> dict[str, Any]:
-    """Runs one episode to the task's step limit and returns its results row."""
-    method.reset(spec.sampler_seed)
-    policy.reset()
-    clock = EpisodeClock()
-    recorder = None
-    if recording_path is not None or rerun_connect is not None:
-        recorder = EpisodeRecorder(recording_path, connect=rerun_connect, meta={
-            **asdict(identity), "task": spec.task, "episode_id": spec.episode_id, "seed": spec.seed,
-            "instruction": env.task.instruction,
-        })
-    vision = policy.vision_attention_modules()
-    capture = AttentionMapCapture(vision[-1]) if recorder is not None and vision else None
-    decode_failures_before = getattr(policy, "decode_failures", 0)
-
-    def act(observation):
-        start = time.perf_counter()
-        action = policy.act(observation, method)
-        clock.policy += time.perf_counter() - start
-        if policy.last_trace is not None:
-            clock.traces.append(policy.last_trace)
-        return action
-
-    def on_step(step, observation, action, _next_observation, info):
-        trace = policy.last_trace
-        attention = capture.latest[0].numpy() if capture is not None and trace is not None else None
-        recorder.log_step(step, observation.image, action, trace, attention, asdict(info))
-
-    with recorder or contextlib.nullcontext(), capture or contextlib.nullcontext():
-        outcome = run_episode(env, act=act, episode_id=spec.episode_id, seed=spec.seed,
-                              on_step=on_step if recorder is not None else None)
-        if recorder is not None:
-            recorder.finish(asdict(outcome))
-    return {
-        **asdict(identity),
-        "task": spec.task,
-        "episode_id": spec.episode_id,
-        "seed": spec.seed,
-        "success": bool(outcome.success),
-        "first_success_step": outcome.first_success_step,
-        "any_grasped": bool(outcome.any_grasped),
-        "any_consecutive_grasp": bool(outcome.any_consecutive_grasp),
-        "steps": outcome.steps,
-        **_trace_summary(clock.traces),
-        "decode_failures": getattr(policy, "decode_failures", 0) - decode_failures_before,
-        "sim_seconds": outcome.sim_seconds,
-        "policy_seconds": clock.policy,
-        "record_seconds": recorder.seconds if recorder is not None else 0.0,
-        "finished_at": datetime.now(UTC).isoformat(timespec="seconds"),
-    }
+def batches(specs: list[EpisodeSpec], batch_size: int) -> Iterator[list[EpisodeSpec]]:
+    """Consecutive groups of at most ``batch_size`` specs of one task, in plan order."""
+    if batch_size < 1:
+        raise ValueError(f"batch size must be >= 1, got {batch_size}")
+    for task in dict.fromkeys(s.task for s in specs):
+        of_task = [s for s in specs if s.task == task]
+        for start in range(0, len(of_task), batch_size):
+            yield of_task[start:start + batch_size]
 
 
 def recording_path(run_dir: Path, spec: EpisodeSpec) -> Path:
     return run_dir / "recordings" / spec.task / f"episode{spec.episode_id:03d}_seed{spec.seed}.rrd"
 
 
-def run_local(specs: list[EpisodeSpec], *, tasks: dict[str, Any], make_env: Callable[[Any], Any], policy: Policy,
-              method: DecodingMethod, identity: RunIdentity, store: ResultsStore, run_episode: Callable,
-              record: bool, rerun_connect: str | None, progress) -> int:
-    """Runs the specs not yet in ``store`` in this process, one env per task; returns how many it ran."""
+def policy_settings(config: dict) -> dict:
+    """What ``EpisodeWorker`` needs to load the run's policy replica."""
+    return {"policy": config["policy"], "checkpoint": config["checkpoint"], "device": config["device"],
+            "dtype": config["dtype"], "policy_options": config["policy_options"]}
+
+
+@dataclass
+class _Episode:
+    """One episode's running account inside a batch."""
+
+    spec: EpisodeSpec
+    recorder: EpisodeRecorder | None
+    decode_failures_before: int
+    policy_seconds: float = 0.0
+    steps: list[StepRecord] = field(default_factory=list)
+
+    def row(self, identity: RunIdentity, sim_seconds: float, decode_failures: int) -> dict[str, Any]:
+        infos = [s.info for s in self.steps]
+        traces = [s.trace for s in self.steps if s.trace is not None]
+        us = [t.u for t in traces if t.u is not None]
+        last = infos[-1]
+        return {
+            **asdict(identity),
+            "task": self.spec.task,
+            "episode_id": self.spec.episode_id,
+            "seed": self.spec.seed,
+            "success": bool(last["success"]),
+            "first_success_step": next((s.step for s in self.steps if s.info["success"]), None),
+            "any_grasped": bool(last["is_src_obj_grasped"]),
+            "any_consecutive_grasp": bool(last["consecutive_grasp"]),
+            "steps": len(self.steps),
+            "u_mean": float(np.mean(us)) if us else None,
+            "u_max": float(np.max(us)) if us else None,
+            "gamma_mean": float(np.mean([t.gamma for t in traces])) if traces else None,
+            "model_calls": len(traces),
+            "decode_failures": decode_failures - self.decode_failures_before,
+            "sim_seconds": sim_seconds,
+            "policy_seconds": self.policy_seconds,
+            "record_seconds": self.recorder.seconds if self.recorder is not None else 0.0,
+            "finished_at": datetime.now(UTC).isoformat(timespec="seconds"),
+        }
+
+
+class EpisodeWorker:
+    """One policy replica + its envs (one batched env per task, made lazily). Plays batches in lock-step."""
+
+    def __init__(self, policy_settings: dict, env_settings: dict, batch_size: int):
+        import policies
+
+        if batch_size < 1:
+            raise ValueError(f"batch size must be >= 1, got {batch_size}")
+        self.policy = policies.load(policy_settings["policy"], policy_settings["checkpoint"],
+                                    device=policy_settings["device"], dtype=policy_settings["dtype"],
+                                    **policy_settings["policy_options"])
+        self.env_settings = dict(env_settings)
+        self.batch_size = batch_size
+        self._envs: dict[str, Any] = {}
+
+    def _env(self, task: str):
+        if task not in self._envs:
+            from envs.batched import make_batched_env
+
+            for other in list(self._envs):  # one task at a time: free the previous task's envs first
+                self._envs.pop(other).close()
+            self._envs[task] = make_batched_env(task, self.batch_size, **self.env_settings)
+        return self._envs[task]
+
+    def play(self, specs: list[EpisodeSpec], *, config: dict, identity: RunIdentity, run_dir: Path | None,
+             record: bool, rerun_connect: str | None = None) -> list[EpisodeResult]:
+        """Plays ``specs`` (one task, at most ``batch_size``) to the task's step limit; one result per spec."""
+        from simpler_scale.config import build_run_method
+
+        if not specs or len(specs) > self.batch_size or len({s.task for s in specs}) != 1:
+            raise ValueError(f"play() takes 1..{self.batch_size} specs of one task, got {[s.key for s in specs]}")
+        if len(specs) > 1:  # until the policies act on batches: one episode after the other
+            return [result for spec in specs for result in self.play(
+                [spec], config=config, identity=identity, run_dir=run_dir, record=record, rerun_connect=rerun_connect)]
+        env = self._env(specs[0].task)
+        policy = self.policy
+        methods = [build_run_method(config, config["method"]) for _ in specs]
+        for method, spec in zip(methods, specs, strict=True):
+            method.reset(spec.sampler_seed)
+        policy.reset()
+        observations = env.reset([(s.episode_id, s.seed) for s in specs])
+        episodes = [_Episode(spec, self._recorder(spec, identity, obs.instruction, run_dir, record, rerun_connect),
+                             getattr(policy, "decode_failures", 0))
+                    for spec, obs in zip(specs, observations, strict=True)]
+        vision = policy.vision_attention_modules()
+        recording = any(e.recorder is not None for e in episodes)
+        capture = AttentionMapCapture(vision[-1]) if recording and vision else None
+        with contextlib.ExitStack() as stack:
+            for episode in episodes:
+                if episode.recorder is not None:
+                    stack.enter_context(episode.recorder)
+            if capture is not None:
+                stack.enter_context(capture)
+            for step in range(env.task.max_steps):
+                started = time.perf_counter()
+                actions = np.stack([np.asarray(policy.act(obs, method), dtype=np.float64)
+                                    for obs, method in zip(observations, methods, strict=True)])
+                traces = [policy.last_trace]
+                share = (time.perf_counter() - started) / len(specs)
+                next_observations, infos = env.step(actions)
+                for b, episode in enumerate(episodes):
+                    episode.policy_seconds += share
+                    record_ = StepRecord(step, traces[b], actions[b], asdict(infos[b]))
+                    episode.steps.append(record_)
+                    if episode.recorder is not None:
+                        attention = capture.latest[b].numpy() if capture is not None and traces[b] is not None \
+                            else None
+                        episode.recorder.log_step(step, observations[b].image, actions[b], traces[b], attention,
+                                                  record_.info)
+                observations = next_observations
+            sim_seconds = env.sim_seconds()
+            decode_failures = getattr(policy, "decode_failures", 0)
+            rows = [e.row(identity, sim_seconds[b], decode_failures) for b, e in enumerate(episodes)]
+            for episode, row in zip(episodes, rows, strict=True):
+                if episode.recorder is not None:
+                    episode.recorder.finish(_outcome(row))
+        return [EpisodeResult(e.spec, row, e.steps) for e, row in zip(episodes, rows, strict=True)]
+
+    @staticmethod
+    def _recorder(spec: EpisodeSpec, identity: RunIdentity, instruction: str, run_dir: Path | None, record: bool,
+                  rerun_connect: str | None) -> EpisodeRecorder | None:
+        path = recording_path(run_dir, spec) if record and run_dir is not None else None
+        if path is None and rerun_connect is None:
+            return None
+        return EpisodeRecorder(path, connect=rerun_connect, meta={
+            **asdict(identity), "task": spec.task, "episode_id": spec.episode_id, "seed": spec.seed,
+            "instruction": instruction,
+        })
+
+    def close(self) -> None:
+        for env in self._envs.values():
+            env.close()
+        self._envs.clear()
+
+
+def _outcome(row: dict) -> dict:
+    """The episode summary a recording ends with (the fields of ``envs.rollout.EpisodeOutcome``)."""
+    keys = ("success", "first_success_step", "any_grasped", "any_consecutive_grasp", "steps", "sim_seconds")
+    return {key: row[key] for key in keys}
+
+
+def run_local(specs: list[EpisodeSpec], *, worker: EpisodeWorker, config: dict, identity: RunIdentity,
+              store: ResultsStore, record: bool, rerun_connect: str | None, progress,
+              on_result: Callable[[EpisodeResult], None] | None = None) -> int:
+    """Plays the specs not yet in ``store`` in this process, ``worker.batch_size`` at a time per task; appends each
+    row (after ``on_result``, e.g. the per-step table) and returns how many episodes it ran."""
     done = store.done_keys()
     todo = [s for s in specs if s.key not in done]
     if len(todo) < len(specs):
         log.info("resuming: %d of %d episodes are already done", len(specs) - len(todo), len(specs))
     progress.reset(total=len(todo))
     finished = successes = 0
-    for task_name in dict.fromkeys(s.task for s in todo):
-        env = make_env(tasks[task_name])
-        try:
-            for spec in (s for s in todo if s.task == task_name):
-                path = recording_path(store.run_dir, spec) if record else None
-                row = run_one_episode(env, policy, method, spec, identity, run_episode, path, rerun_connect)
-                store.append(row)
-                finished += 1
-                successes += row["success"]
-                progress.update(1)
-                progress.set_postfix(success=f"{successes / finished:.0%}")
-                log.info("%s episode %d seed %d: %s, grasped=%s, %d steps, policy %.1fs, sim %.1fs%s",
-                         spec.task, spec.episode_id, spec.seed, "success" if row["success"] else "failure",
-                         row["any_grasped"], row["steps"], row["policy_seconds"], row["sim_seconds"],
-                         f", u_mean={row['u_mean']:.3f}" if row["u_mean"] is not None else "")
-        finally:
-            env.close()
+    for batch in batches(todo, worker.batch_size):
+        for result in worker.play(batch, config=config, identity=identity, run_dir=store.run_dir, record=record,
+                                  rerun_connect=rerun_connect):
+            if on_result is not None:
+                on_result(result)
+            row, spec = result.row, result.spec
+            store.append(row)
+            finished += 1
+            successes += row["success"]
+            progress.update(1)
+            progress.set_postfix(success=f"{successes / finished:.0%}")
+            log.info("%s episode %d seed %d: %s, grasped=%s, %d steps, policy %.1fs, sim %.1fs%s",
+                     spec.task, spec.episode_id, spec.seed, "success" if row["success"] else "failure",
+                     row["any_grasped"], row["steps"], row["policy_seconds"], row["sim_seconds"],
+                     f", u_mean={row['u_mean']:.3f}" if row["u_mean"] is not None else "")
     return finished
