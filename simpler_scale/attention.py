@@ -1,8 +1,9 @@
 """Vision-attention temperature and attention maps for transformers attention modules.
 
-Works on any module that keeps its softmax scale in a float attribute ``scale`` and passes it to the attention
-kernel as ``scaling`` (transformers' ``SiglipAttention`` does, under eager, sdpa and flash alike), so changing
-``scale`` changes the attention whatever kernel runs.
+Works on any module that projects its queries with a ``q_proj`` submodule and keeps its softmax scale in a float
+attribute ``scale`` (transformers' ``SiglipAttention`` does, under eager, sdpa and flash alike). The temperature of
+sample b is applied by scaling its queries by 1/γ_b as ``q_proj`` returns them: softmax((q/γ_b)·kᵀ·scale) is
+softmax(QKᵀ/(√d·γ_b)) whatever kernel runs, and the episodes of one batch can each have their own γ.
 """
 
 from __future__ import annotations
@@ -15,10 +16,12 @@ from torch import nn
 
 
 class AttentionTemperature:
-    """Applies softmax(QKᵀ/(√d·γ)) on every given module for the duration of a ``with applied(γ):`` block.
+    """Applies softmax(QKᵀ/(√d·γ_b)) to sample b on every given module for the duration of ``with applied(γ):``.
 
-    γ > 1 flattens attention (broader looking), γ < 1 sharpens it. γ = 1 touches nothing, so the model is
-    bit-identical to an unpatched one; on exit, normal or by exception, the exact original scales are restored.
+    ``γ`` is one float for every sample or one per sample of the batch (its first dimension). γ > 1 flattens
+    attention (broader looking), γ < 1 sharpens it. Where every γ is 1 nothing is touched, so the model is
+    bit-identical to an unpatched one (a sample with γ = 1 in a mixed batch is multiplied by exactly 1.0); on exit,
+    normal or by exception, the hooks are removed.
     """
 
     def __init__(self, modules: Sequence[nn.Module]):
@@ -26,35 +29,47 @@ class AttentionTemperature:
         if not modules:
             raise ValueError("no attention modules were given")
         for module in modules:
-            if not isinstance(getattr(module, "scale", None), float):
-                raise TypeError(f"{type(module).__name__} has no float attribute 'scale' to temper")
+            if not isinstance(getattr(module, "scale", None), float) or not isinstance(
+                    getattr(module, "q_proj", None), nn.Module):
+                raise TypeError(f"{type(module).__name__} has no query projection 'q_proj' and float 'scale' to "
+                                f"temper")
         self.modules = modules
 
     def __len__(self) -> int:
         return len(self.modules)
 
     @contextmanager
-    def applied(self, gamma: float) -> Iterator[None]:
-        if not gamma > 0:
-            raise ValueError(f"attention temperature must be positive, got {gamma}")
-        if gamma == 1.0:
+    def applied(self, gamma: float | Sequence[float]) -> Iterator[None]:
+        gammas = torch.as_tensor([gamma] if isinstance(gamma, int | float) else list(gamma), dtype=torch.float64)
+        if gammas.ndim != 1 or not len(gammas) or not (gammas > 0).all():
+            raise ValueError(f"attention temperatures must be positive, got {gamma}")
+        if (gammas == 1.0).all():
             yield
             return
-        originals = [module.scale for module in self.modules]
+        factors = (1.0 / gammas).float()
+        shared = isinstance(gamma, int | float)
+
+        def temper(_module: nn.Module, _args: tuple, queries: torch.Tensor) -> torch.Tensor:
+            if not shared and queries.shape[0] != len(factors):
+                raise ValueError(f"{len(factors)} attention temperatures for a batch of {queries.shape[0]}")
+            factor = factors.to(queries.device, queries.dtype)
+            return queries * (factor if shared else factor.view(-1, *[1] * (queries.ndim - 1)))
+
+        handles = []
         try:
-            for module, scale in zip(self.modules, originals, strict=True):
-                module.scale = scale / gamma
+            for module in self.modules:
+                handles.append(module.q_proj.register_forward_hook(temper))
             yield
         finally:
-            for module, scale in zip(self.modules, originals, strict=True):
-                module.scale = scale
+            for handle in handles:
+                handle.remove()
 
 
 class AttentionMapCapture:
     """Records, on each forward of one attention module, the mean attention each token receives.
 
-    Fused kernels (sdpa) return no weights, so the map is recomputed from the module's own q/k projections and its
-    current ``scale`` (γ included): softmax(QKᵀ·scale) averaged over heads and queries → (batch, tokens).
+    Fused kernels (sdpa) return no weights, so the map is recomputed from the module's own q/k projections (with the
+    temperature's query scaling, so γ is included) and its ``scale``: softmax(QKᵀ·scale) averaged over heads and queries → (batch, tokens).
     Use as a context manager; ``latest`` holds the last map (float32, on CPU).
     """
 

@@ -1,11 +1,16 @@
 """Token choosers over a position's slice logits ``(..., |V|)``; each returns slice indices of the leading shape.
 
-Randomness only comes from the explicit ``torch.Generator`` passed in, so a seeded episode is reproducible.
+Randomness only comes from the explicit ``torch.Generator`` passed in, so a seeded episode is reproducible. A batch
+of episodes passes one generator per row: each row then draws exactly what it would draw on its own.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import torch
+
+Generators = torch.Generator | Sequence[torch.Generator] | None
 
 MIN_TEMPERATURE = 1e-3
 """Below this temperature sampling is numerically a one-hot: take the argmax instead (as the authors' code does)."""
@@ -15,15 +20,21 @@ def greedy(logits: torch.Tensor) -> torch.Tensor:
     return logits.argmax(-1)
 
 
-def _sample(logits: torch.Tensor, generator: torch.Generator | None) -> torch.Tensor:
-    """One draw from softmax(logits) per row; -inf entries are never drawn."""
+def _sample(logits: torch.Tensor, generator: Generators) -> torch.Tensor:
+    """One draw from softmax(logits) per row (row i from ``generator[i]`` when a sequence); -inf is never drawn."""
     flat = logits.reshape(-1, logits.shape[-1]).float()
     probs = torch.softmax(flat, -1)
-    return torch.multinomial(probs, 1, generator=generator).reshape(logits.shape[:-1])
+    if generator is None or isinstance(generator, torch.Generator):
+        drawn = torch.multinomial(probs, 1, generator=generator)
+    else:
+        if len(generator) != len(probs):
+            raise ValueError(f"{len(generator)} generators for {len(probs)} rows")
+        drawn = torch.cat([torch.multinomial(row, 1, generator=g) for row, g in zip(probs, generator, strict=True)])
+    return drawn.reshape(logits.shape[:-1])
 
 
 def sample_temperature(
-    logits: torch.Tensor, temperature: float | torch.Tensor, generator: torch.Generator | None = None
+    logits: torch.Tensor, temperature: float | torch.Tensor, generator: Generators = None
 ) -> torch.Tensor:
     """Draws from softmax(logits / t); rows whose t < ``MIN_TEMPERATURE`` take the argmax."""
     t = torch.as_tensor(temperature, dtype=torch.float32, device=logits.device).expand(logits.shape[:-1])
@@ -55,13 +66,13 @@ def top_p_logits(logits: torch.Tensor, p: float) -> torch.Tensor:
 
 
 def sample_top_k(
-    logits: torch.Tensor, k: int, temperature: float = 1.0, generator: torch.Generator | None = None
+    logits: torch.Tensor, k: int, temperature: float | torch.Tensor = 1.0, generator: Generators = None
 ) -> torch.Tensor:
     return sample_temperature(top_k_logits(logits, k), temperature, generator)
 
 
 def sample_top_p(
-    logits: torch.Tensor, p: float, temperature: float = 1.0, generator: torch.Generator | None = None
+    logits: torch.Tensor, p: float, temperature: float | torch.Tensor = 1.0, generator: Generators = None
 ) -> torch.Tensor:
     return sample_temperature(top_p_logits(logits, p), temperature, generator)
 

@@ -1,15 +1,24 @@
 """Decoding methods: greedy, the sampling baselines, SCALE and its ablations, behind one interface.
 
-A policy never implements a method. It writes its token loop once, as a ``generate(choose)`` callable that runs
-the vision tower and the LM and asks ``choose(position, logits, vocab)`` for every generated token; the method
-decides γ for the vision tower, the token at each position, and folds the step's uncertainty afterwards:
+A policy never implements a method. It writes its token loop once, for a batch of B episodes, as a
+``generate(choose)`` callable that runs the vision tower and the LM and asks, at every generated position,
 
-    tokens, trace = method.decode(generate, attention)
+    choose(positions, logits, vocabs, samples=None) -> ids
+
+with one row of full-vocabulary ``logits`` (n, V) per sample still generating (``samples``: their indices in the
+batch, default all), each with its own ``position`` and ``VocabSlice``. A batch of per-episode methods decides γ for
+each sample's vision tower, the token of each row, and folds each episode's uncertainty afterwards:
+
+    tokens, traces = MethodBatch(methods).decode(generate, attention)      # one StepTrace per episode
+    tokens, trace = method.decode(generate_one, attention)                 # one episode: choose(position, logits, vocab)
 
 ``position`` counts the action positions of one model call (0, 1, …); ``vocab`` is the position's
 ``VocabSlice``, or ``None`` for structural tokens (a format prefix, a terminator) that are always taken greedily
 and not traced. Greedy choices are unconstrained over the full vocabulary, as the original models' ``generate``
 does; sampling and every uncertainty see only the position's slice.
+
+Every method object is one episode's state (controller ū, Δu, γ and a generator seeded per episode), so a batched
+run draws exactly the random numbers the sequential run draws; the arithmetic runs vectorised over the batch.
 
 ``sampled_positions`` (per backbone, e.g. 3 for SpatialVLA, 5 for π0-FAST) is how many leading positions the
 sampling methods draw; later positions are greedy, and the step uncertainty is the mean over those leading
@@ -18,21 +27,22 @@ positions. ``None`` means every position.
 
 from __future__ import annotations
 
-import contextlib
 import inspect
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
 import torch
 
 from simpler_scale.attention import AttentionTemperature
-from simpler_scale.decoding import adaptive_temperature, sample_temperature, sample_top_k, sample_top_p
+from simpler_scale.decoding import adaptive_temperature, sample_temperature, top_k_logits, top_p_logits
 from simpler_scale.scale import AttentionController
-from simpler_scale.uncertainty import DEFAULT_EPS, NORMALIZED_METRICS, self_uncertainty
+from simpler_scale.uncertainty import DEFAULT_EPS, NORMALIZED_METRICS, max_prob_uncertainty, self_uncertainty
 from simpler_scale.vocab import VocabSlice
 
 Chooser = Callable[[int, torch.Tensor, VocabSlice | None], int]
+BatchChooser = Callable[..., list[int]]
+"""``choose(positions, logits (n, V), vocabs, samples=None) -> n ids`` (see the module docstring)."""
 
 
 @dataclass(frozen=True)
@@ -43,11 +53,12 @@ class TokenTrace:
     u: float  # self-uncertainty over the position's slice
     tau: float | None  # sampling temperature; None when the token was taken greedily
     active: bool  # inside ``sampled_positions``: counted in the step uncertainty
+    p_max: float  # top-1 probability over the position's slice
 
 
 @dataclass
 class StepTrace:
-    """Everything one model call decided: what the recorder draws and the results summarise."""
+    """Everything one model call decided for one episode: what the recorder draws and the results summarise."""
 
     gamma: float  # vision temperature applied during this call
     tokens: list[TokenTrace] = field(default_factory=list)
@@ -62,11 +73,16 @@ class MethodError(ValueError):
 
 
 class DecodingMethod:
-    """Base: greedy decoding with uncertainty tracing. Subclasses override ``_draw`` and/or the γ policy."""
+    """Base: greedy decoding with uncertainty tracing; one object per episode.
+
+    Subclasses set ``samples`` and override ``_temperatures`` (and ``_filter`` for truncated sampling); both work
+    on the rows of a batch at once and read only the method's settings, never its episode state.
+    """
 
     name: ClassVar[str] = ""
     samples: ClassVar[bool] = False
     adapts_attention: ClassVar[bool] = False
+    probes: ClassVar[bool] = False  # a greedy γ = 1 pass measures u_t before the executed pass (the oracle)
 
     def __init__(
         self,
@@ -87,6 +103,13 @@ class DecodingMethod:
         self.generator = torch.Generator()
         self.reset()
 
+    def settings(self) -> tuple:
+        """What decides the method's arithmetic (not its episode state): equal across the episodes of a batch."""
+        state = {"controller", "generator"}
+        controller = self.controller
+        return (type(self), self.name, tuple(sorted((k, v) for k, v in vars(self).items() if k not in state)),
+                (controller.kappa, controller.alpha, controller.sensitivity, controller.signal))
+
     def reset(self, seed: int = 0) -> None:
         """Starts an episode: clears the uncertainty history and reseeds the sampler."""
         self.controller.reset()
@@ -98,52 +121,122 @@ class DecodingMethod:
     def is_active(self, position: int) -> bool:
         return self.sampled_positions is None or position < self.sampled_positions
 
-    def _draw(self, logits: torch.Tensor, u: torch.Tensor) -> tuple[int, float]:
-        """Chooses an index into the slice logits; returns it with the temperature used."""
+    def _filter(self, logits: torch.Tensor) -> torch.Tensor:
+        """The slice logits (n, S) sampling draws from (top-k / top-p mask the rest)."""
+        return logits
+
+    def _temperatures(self, logits: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+        """The (n,) sampling temperatures of slice logits (n, S) whose self-uncertainties are ``u``."""
         raise NotImplementedError
-
-    def _chooser(self, trace: StepTrace, sample: bool) -> Chooser:
-        def choose(position: int, logits: torch.Tensor, vocab: VocabSlice | None) -> int:
-            if logits.ndim != 1:
-                raise ValueError(f"choose() takes one position's logits (V,), got shape {tuple(logits.shape)}")
-            if vocab is None:
-                return int(logits.argmax())
-            restricted = vocab.restrict(logits)
-            u = self_uncertainty(restricted, self.eps)
-            active = self.is_active(position)
-            tau = None
-            if sample and active:
-                index, tau = self._draw(restricted, u)
-                token = int(vocab.to_vocab_id(index))
-            else:
-                token = int(logits.argmax())
-            trace.tokens.append(TokenTrace(position, vocab.factor, token, float(u), tau, active))
-            return token
-
-        return choose
-
-    def _run(self, generate: Callable[[Chooser], Any], attention: AttentionTemperature | None, gamma: float,
-             sample: bool) -> tuple[Any, StepTrace]:
-        trace = StepTrace(gamma=gamma)
-        chooser = self._chooser(trace, sample)
-        with attention.applied(gamma) if attention is not None else contextlib.nullcontext():
-            return generate(chooser), trace
-
-    @staticmethod
-    def _step_uncertainties(trace: StepTrace) -> list[float]:
-        return [t.u for t in trace.tokens if t.active]
 
     def decode(self, generate: Callable[[Chooser], Any], attention: AttentionTemperature | None = None
                ) -> tuple[Any, StepTrace]:
-        result, trace = self._run(generate, attention, self.vision_temperature(), self.samples)
-        self._fold(trace, self._step_uncertainties(trace))
+        """One episode's model call: ``generate`` asks ``choose(position, logits (V,), vocab) -> id``."""
+
+        def generate_batch(choose: BatchChooser) -> Any:
+            def choose_one(position: int, logits: torch.Tensor, vocab: VocabSlice | None) -> int:
+                if logits.ndim != 1:
+                    raise ValueError(f"choose() takes one position's logits (V,), got shape {tuple(logits.shape)}")
+                return choose([position], logits[None], [vocab])[0]
+
+            return generate(choose_one)
+
+        result, [trace] = MethodBatch([self]).decode(generate_batch, attention)
         return result, trace
 
-    def _fold(self, trace: StepTrace, uncertainties: list[float]) -> None:
+    def fold(self, trace: StepTrace, uncertainties: list[float]) -> None:
+        """Folds one call's active token uncertainties into this episode's history (and into ``trace``)."""
         if not uncertainties:
             return  # a call with no action token (e.g. a chunk that failed to start) leaves the history alone
         signal = self.controller.update(uncertainties)
         trace.u, trace.ema, trace.delta = signal.u, signal.ema, signal.delta
+
+
+class MethodBatch:
+    """The methods of B episodes decoded in one batched model call (same method and settings, own state each)."""
+
+    def __init__(self, methods: Sequence[DecodingMethod]):
+        self.methods = list(methods)
+        if not self.methods:
+            raise ValueError("a method batch needs at least one method")
+        if len({m.settings() for m in self.methods}) != 1:
+            raise ValueError("the episodes of a batch must use one method with one set of settings")
+        self.method = self.methods[0]  # whose settings every row shares
+
+    def __len__(self) -> int:
+        return len(self.methods)
+
+    def vision_temperatures(self) -> list[float]:
+        return [m.vision_temperature() for m in self.methods]
+
+    def decode(self, generate: Callable[[BatchChooser], Any], attention: AttentionTemperature | None = None
+               ) -> tuple[Any, list[StepTrace]]:
+        """Runs one batched model call; returns its result and one StepTrace per episode (history folded)."""
+        if self.method.probes:
+            _, probes = self._run(generate, None, [1.0] * len(self), sample=False)
+            uncertainties = [_step_uncertainties(p) for p in probes]
+            gammas = [m.controller.preview(us) if us else 1.0 for m, us in zip(self.methods, uncertainties,
+                                                                               strict=True)]
+            result, traces = self._run(generate, attention, gammas, self.method.samples)
+            for method, probe, trace, us in zip(self.methods, probes, traces, uncertainties, strict=True):
+                method.fold(probe, us)
+                trace.u, trace.ema, trace.delta, trace.probe = probe.u, probe.ema, probe.delta, probe
+            return result, traces
+        result, traces = self._run(generate, attention, self.vision_temperatures(), self.method.samples)
+        for method, trace in zip(self.methods, traces, strict=True):
+            method.fold(trace, _step_uncertainties(trace))
+        return result, traces
+
+    def _run(self, generate: Callable[[BatchChooser], Any], attention: AttentionTemperature | None,
+             gammas: list[float], sample: bool) -> tuple[Any, list[StepTrace]]:
+        traces = [StepTrace(gamma=g) for g in gammas]
+        chooser = self._chooser(traces, sample)
+        if attention is None:
+            return generate(chooser), traces
+        with attention.applied(gammas):
+            return generate(chooser), traces
+
+    def _chooser(self, traces: list[StepTrace], sample: bool) -> BatchChooser:
+        method = self.method
+
+        def choose(positions: Sequence[int], logits: torch.Tensor, vocabs: Sequence[VocabSlice | None],
+                   samples: Sequence[int] | None = None) -> list[int]:
+            samples = list(range(len(traces))) if samples is None else list(samples)
+            if logits.ndim != 2 or not len(positions) == len(vocabs) == len(samples) == len(logits):
+                raise ValueError(f"choose() takes one position, vocabulary slice and sample index per logits row "
+                                 f"(n, V); got logits {tuple(logits.shape)}, {len(positions)} positions, "
+                                 f"{len(vocabs)} slices, {len(samples)} samples")
+            tokens = logits.argmax(-1).tolist()
+            groups: dict[int, tuple[VocabSlice, list[int]]] = {}
+            for row, vocab in enumerate(vocabs):
+                if vocab is not None:
+                    groups.setdefault(id(vocab), (vocab, []))[1].append(row)
+            for vocab, rows in groups.values():
+                restricted = vocab.restrict(logits if len(rows) == len(logits) else logits[rows])
+                u = self_uncertainty(restricted, method.eps)
+                p_max = 1.0 - max_prob_uncertainty(restricted)
+                active = [method.is_active(positions[row]) for row in rows]
+                drawn = [i for i, a in enumerate(active) if sample and a]
+                taus: dict[int, float] = {}
+                if drawn:
+                    subset = restricted[drawn] if len(drawn) < len(rows) else restricted
+                    tau = method._temperatures(subset, u[drawn] if len(drawn) < len(rows) else u)
+                    generators = [self.methods[samples[rows[i]]].generator for i in drawn]
+                    picked = sample_temperature(method._filter(subset), tau, generators)
+                    for i, index, t in zip(drawn, picked.tolist(), tau.tolist(), strict=True):
+                        tokens[rows[i]] = int(vocab.to_vocab_id(index))
+                        taus[i] = t
+                for i, row in enumerate(rows):
+                    traces[samples[row]].tokens.append(TokenTrace(
+                        positions[row], vocab.factor, tokens[row], float(u[i]), taus.get(i), active[i],
+                        float(p_max[i])))
+            return tokens
+
+        return choose
+
+
+def _step_uncertainties(trace: StepTrace) -> list[float]:
+    return [t.u for t in trace.tokens if t.active]
 
 
 class Greedy(DecodingMethod):
@@ -160,32 +253,30 @@ class TemperatureSampling(DecodingMethod):
         self.temperature = temperature
         super().__init__(**common)
 
-    def _draw(self, logits, u):
-        return int(sample_temperature(logits, self.temperature, self.generator)), self.temperature
+    def _temperatures(self, logits, u):
+        return torch.full(u.shape, self.temperature, dtype=torch.float32)
 
 
-class TopKSampling(DecodingMethod):
+class TopKSampling(TemperatureSampling):
     name = "topk"
-    samples = True
 
     def __init__(self, *, k: int = 40, temperature: float = 0.7, **common: Any):
-        self.k, self.temperature = k, temperature
-        super().__init__(**common)
+        self.k = k
+        super().__init__(temperature=temperature, **common)
 
-    def _draw(self, logits, u):
-        return int(sample_top_k(logits, self.k, self.temperature, self.generator)), self.temperature
+    def _filter(self, logits):
+        return top_k_logits(logits, self.k)
 
 
-class TopPSampling(DecodingMethod):
+class TopPSampling(TemperatureSampling):
     name = "topp"
-    samples = True
 
     def __init__(self, *, p: float = 0.9, temperature: float = 1.0, **common: Any):
-        self.p, self.temperature = p, temperature
-        super().__init__(**common)
+        self.p = p
+        super().__init__(temperature=temperature, **common)
 
-    def _draw(self, logits, u):
-        return int(sample_top_p(logits, self.p, self.temperature, self.generator)), self.temperature
+    def _filter(self, logits):
+        return top_p_logits(logits, self.p)
 
 
 class Scale(DecodingMethod):
@@ -205,12 +296,10 @@ class Scale(DecodingMethod):
         self.T0, self.metric = T0, metric
         super().__init__(**common)
 
-    def _draw(self, logits, u):
+    def _temperatures(self, logits, u):
         if self.metric is None:
-            tau = float(adaptive_temperature(u, self.T0))
-        else:
-            tau = float(self.T0 * NORMALIZED_METRICS[self.metric](logits))
-        return int(sample_temperature(logits, tau, self.generator)), tau
+            return adaptive_temperature(u, self.T0)
+        return (self.T0 * NORMALIZED_METRICS[self.metric](logits)).float()
 
 
 class ScaleDecodingOnly(Scale):
@@ -251,15 +340,7 @@ class TwoStep(Scale):
     Twice the model calls of SCALE per step."""
 
     name = "two-step"
-
-    def decode(self, generate, attention=None):
-        _, probe = self._run(generate, None, 1.0, sample=False)
-        uncertainties = self._step_uncertainties(probe)
-        gamma = self.controller.preview(uncertainties) if uncertainties else 1.0
-        result, trace = self._run(generate, attention, gamma, self.samples)
-        self._fold(probe, uncertainties)
-        trace.u, trace.ema, trace.delta, trace.probe = probe.u, probe.ema, probe.delta, probe
-        return result, trace
+    probes = True
 
 
 METHODS: dict[str, type[DecodingMethod]] = {

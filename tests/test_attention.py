@@ -78,10 +78,38 @@ def test_original_state_restored_on_exception(pixels):
     scales = [m.scale for m in modules]
     plain = model(pixel_values=pixels).last_hidden_state
     with pytest.raises(RuntimeError, match="boom"), AttentionTemperature(modules).applied(1.7):
-        assert modules[0].scale != scales[0]
+        assert len(modules[0].q_proj._forward_hooks) == 1
         raise RuntimeError("boom")
     assert [m.scale for m in modules] == scales
+    assert not any(m.q_proj._forward_hooks for m in modules)
     assert torch.equal(model(pixel_values=pixels).last_hidden_state, plain)
+
+
+@torch.no_grad()
+@pytest.mark.parametrize("implementation", IMPLEMENTATIONS)
+def test_per_sample_gamma_matches_the_hand_computation_and_separate_calls(implementation):
+    """A batch with γ = (0.5, 1, 2): sample b gets softmax(QKᵀ/(√d·γ_b))V, the same as its own call under γ_b."""
+    model = tiny_siglip(implementation)
+    layer = attention_modules(model)[0]
+    gammas = [0.5, 1.0, 2.0]
+    hidden = torch.randn(3, 16, 32, generator=torch.Generator().manual_seed(4))
+    q = layer.q_proj(hidden).view(3, 16, 2, 16).transpose(1, 2)
+    k = layer.k_proj(hidden).view(3, 16, 2, 16).transpose(1, 2)
+    v = layer.v_proj(hidden).view(3, 16, 2, 16).transpose(1, 2)
+    scale = torch.tensor(gammas).view(3, 1, 1, 1) * 16**0.5
+    weights = torch.softmax(q @ k.transpose(-1, -2) / scale, -1)
+    expected = layer.out_proj((weights @ v).transpose(1, 2).reshape(3, 16, 32))
+    handle = AttentionTemperature([layer])
+    with handle.applied(gammas):
+        batched, _ = layer(hidden)
+    torch.testing.assert_close(batched, expected, atol=1e-5, rtol=1e-5)
+    for b, gamma in enumerate(gammas):
+        with handle.applied(gamma):
+            alone, _ = layer(hidden[b:b + 1])
+        torch.testing.assert_close(batched[b:b + 1], alone, atol=1e-6, rtol=1e-6)
+    assert torch.equal(batched[1], layer(hidden)[0][1])  # γ = 1 in a mixed batch is bit-identical
+    with pytest.raises(ValueError, match="2 attention temperatures for a batch of 3"), handle.applied([1.0, 2.0]):
+        layer(hidden)
 
 
 def test_rejects_modules_without_a_scale_and_bad_gamma():
@@ -92,10 +120,12 @@ def test_rejects_modules_without_a_scale_and_bad_gamma():
     handle = AttentionTemperature(attention_modules(tiny_siglip("eager")))
     with pytest.raises(ValueError, match="positive"), handle.applied(0.0):
         pass
+    with pytest.raises(ValueError, match="positive"), handle.applied([1.0, -2.0]):
+        pass
 
 
 @torch.no_grad()
-@pytest.mark.parametrize("gamma", [1.0, 2.0])
+@pytest.mark.parametrize("gamma", [1.0, 2.0, [0.5, 2.0]])
 def test_attention_map_matches_eager_weights(pixels, gamma):
     """The capture recomputes what eager returns: mean over heads and queries of the last layer's weights."""
     model = tiny_siglip("eager")

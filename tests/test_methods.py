@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from simpler_scale.attention import AttentionTemperature
-from simpler_scale.methods import MethodError, build_method, method_names, method_parameters
+from simpler_scale.methods import MethodBatch, MethodError, build_method, method_names, method_parameters
 from simpler_scale.uncertainty import self_uncertainty
 from simpler_scale.vocab import VocabSlice
 
@@ -29,7 +29,7 @@ class ToyModel:
     def generate(self, choose):
         sharpness = SHARPNESS[self.calls % len(SHARPNESS)]
         self.calls += 1
-        self.gammas.append(1.0 if self.scale_module is None else 0.125 / self.scale_module.scale)
+        self.gammas.append(1.0 if self.scale_module is None else self.scale_module.gamma())
         tokens, previous = [], VOCAB
         choose(None, TABLE[previous], None)  # a structural token: greedy, untraced
         for k in range(self.positions):
@@ -40,9 +40,16 @@ class ToyModel:
 
 
 class ScaledModule(torch.nn.Module):
+    """The attention handle's contract: a float ``scale`` and a ``q_proj`` whose output it tempers."""
+
     def __init__(self):
         super().__init__()
         self.scale = 0.125
+        self.q_proj = torch.nn.Identity()
+
+    def gamma(self, batch: int = 1) -> list[float] | float:
+        gammas = (1.0 / self.q_proj(torch.ones(batch, 1, 1))).flatten().tolist()
+        return gammas if batch > 1 else gammas[0]
 
 
 def run(method, steps=5, positions=6):
@@ -172,3 +179,75 @@ def test_reset_restarts_the_uncertainty_history():
     run(method, steps=4)
     method.reset()
     assert method.vision_temperature() == 1.0
+
+
+class BatchToyModel:
+    """The toy for B episodes at once: sample b's logits have their own sharpness, and sample b generates
+    ``lengths[b]`` positions (rows drop out of ``choose`` once done, as π0-FAST's do at their end token)."""
+
+    def __init__(self, sharpness, lengths, scale_module):
+        self.sharpness, self.lengths, self.scale_module, self.gammas = sharpness, lengths, scale_module, []
+
+    def generate(self, choose):
+        batch = len(self.sharpness)
+        self.gammas.append(self.scale_module.gamma(batch))
+        previous, tokens = [VOCAB] * batch, [[] for _ in range(batch)]
+        for k in range(max(self.lengths)):
+            rows = [b for b in range(batch) if k < self.lengths[b]]
+            logits = torch.stack([TABLE[previous[b]] * (1.0 + 0.1 * k) * self.sharpness[b] for b in rows])
+            chosen = choose([k] * len(rows), logits, [SLICES[k % 2]] * len(rows), rows)
+            for b, token in zip(rows, chosen, strict=True):
+                previous[b] = token
+                tokens[b].append(token)
+        return tokens
+
+
+@pytest.mark.parametrize("name", ["greedy", "sampling", "topk", "topp", "scale", "scale-metric=entropy", "two-step"])
+def test_a_batch_decides_what_each_episode_decides_alone(name):
+    """Per-episode state: B episodes decoded together give each one the tokens, u, τ and γ of its own run."""
+    sharpness, lengths, seeds = [1.0, 0.5, 2.0], [6, 4, 6], [11, 12, 13]
+    params = {"sampled_positions": 3, **({"T0": 3.0} if "scale" in name or name == "two-step" else {})}
+
+    def methods():
+        made = [build_method(name, **params) for _ in seeds]
+        for method, seed in zip(made, seeds, strict=True):
+            method.reset(seed)
+        return made
+
+    module = ScaledModule()
+    batch = MethodBatch(methods())
+    model = BatchToyModel(sharpness, lengths, module)
+    batched = [batch.decode(model.generate, AttentionTemperature([module]))[1] for _ in range(5)]
+    for b, method in enumerate(methods()):
+        alone_module = ScaledModule()
+        alone_model = BatchToyModel(sharpness[b:b + 1], lengths[b:b + 1], alone_module)
+        alone = [MethodBatch([method]).decode(alone_model.generate, AttentionTemperature([alone_module]))[1][0]
+                 for _ in range(5)]
+        assert [t.gamma for t in alone] == [steps[b].gamma for steps in batched]
+        assert [t.tokens for t in alone] == [steps[b].tokens for steps in batched]
+        assert [(t.u, t.ema, t.delta) for t in alone] == [(s[b].u, s[b].ema, s[b].delta) for s in batched]
+        assert [len(t.tokens) for t in alone] == [lengths[b]] * 5
+    executed = model.gammas[1::2] if name == "two-step" else model.gammas  # the oracle probes at γ = 1 first
+    assert executed == [pytest.approx([t.gamma for t in steps], rel=1e-6) for steps in batched]
+    if name.startswith("scale"):  # (the oracle's greedy probe sees the same u every call here: its γ stays 1)
+        assert len({t.gamma for t in batched[-1]}) == 3  # the episodes' γ really differ inside one call
+
+
+def test_p_max_is_the_top_probability_over_the_slice():
+    _, traces = run(build_method("greedy"), steps=1)
+    token = traces[0].tokens[0]
+    assert token.p_max == pytest.approx(float(torch.softmax(TABLE[VOCAB][10:22].double(), -1).max()))
+
+
+def test_a_batch_needs_one_method_with_one_setting():
+    with pytest.raises(ValueError, match="one method with one set of settings"):
+        MethodBatch([build_method("scale", T0=0.3), build_method("scale", T0=0.5)])
+    with pytest.raises(ValueError, match="one method"):
+        MethodBatch([build_method("greedy"), build_method("sampling")])
+    batch = MethodBatch([build_method("greedy"), build_method("greedy")])
+
+    def generate(choose):
+        return choose([0], TABLE[:1], [SLICES[0]])
+
+    with pytest.raises(ValueError, match="one position, vocabulary slice and sample index per logits row"):
+        batch.decode(generate)
