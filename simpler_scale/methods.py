@@ -45,6 +45,17 @@ BatchChooser = Callable[..., list[int]]
 """``choose(positions, logits (n, V), vocabs, samples=None) -> n ids`` (see the module docstring)."""
 
 
+def one_episode(choose: Chooser) -> BatchChooser:
+    """A one-episode ``choose(position, logits (V,), vocab)`` asked by a batched token loop of one sample."""
+
+    def choose_batch(positions, logits, vocabs, samples=None):
+        if len(logits) != 1:
+            raise ValueError(f"a one-episode chooser got a batch of {len(logits)}")
+        return [choose(positions[0], logits[0], vocabs[0])]
+
+    return choose_batch
+
+
 @dataclass(frozen=True)
 class TokenTrace:
     position: int

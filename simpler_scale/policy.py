@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -15,13 +16,19 @@ from simpler_scale.types import Observation
 class Policy(Protocol):
     name: str
     checkpoint: str  # what was loaded: a folder, a hub id, or "tiny"
-    last_trace: StepTrace | None  # the decision of the latest act() that called the model; None when it did not
+    last_traces: list[StepTrace | None]  # per episode, the decision of the latest act that called the model for it
+    last_trace: StepTrace | None  # ``last_traces[0]``
 
-    def reset(self) -> None:
-        """Starts an episode (clears ensemblers, action queues, caches)."""
+    def reset(self, episodes: int = 1) -> None:
+        """Starts ``episodes`` episodes played side by side (clears ensemblers, action queues, caches)."""
+
+    def act_batch(self, observations: Sequence[Observation], methods: Sequence[DecodingMethod] | None = None
+                  ) -> np.ndarray:
+        """The (B, 7) env actions of this control step for the B episodes, in one batched model call; ``methods``
+        (one per episode, each holding its episode's state) default to greedy."""
 
     def act(self, observation: Observation, method: DecodingMethod | None = None) -> np.ndarray:
-        """The 7-D env action for this control step; ``method`` defaults to greedy."""
+        """``act_batch`` for the one episode started by ``reset()``."""
 
     def vision_attention_modules(self) -> list[nn.Module]:
         """Every self-attention module of the vision encoder, in layer order (empty for non-neural policies)."""

@@ -105,7 +105,6 @@ class _Episode:
 
     spec: EpisodeSpec
     recorder: EpisodeRecorder | None
-    decode_failures_before: int
     policy_seconds: float = 0.0
     steps: list[StepRecord] = field(default_factory=list)
 
@@ -128,7 +127,7 @@ class _Episode:
             "u_max": float(np.max(us)) if us else None,
             "gamma_mean": float(np.mean([t.gamma for t in traces])) if traces else None,
             "model_calls": len(traces),
-            "decode_failures": decode_failures - self.decode_failures_before,
+            "decode_failures": decode_failures,
             "sim_seconds": sim_seconds,
             "policy_seconds": self.policy_seconds,
             "record_seconds": self.recorder.seconds if self.recorder is not None else 0.0,
@@ -167,18 +166,14 @@ class EpisodeWorker:
 
         if not specs or len(specs) > self.batch_size or len({s.task for s in specs}) != 1:
             raise ValueError(f"play() takes 1..{self.batch_size} specs of one task, got {[s.key for s in specs]}")
-        if len(specs) > 1:  # until the policies act on batches: one episode after the other
-            return [result for spec in specs for result in self.play(
-                [spec], config=config, identity=identity, run_dir=run_dir, record=record, rerun_connect=rerun_connect)]
         env = self._env(specs[0].task)
         policy = self.policy
         methods = [build_run_method(config, config["method"]) for _ in specs]
         for method, spec in zip(methods, specs, strict=True):
             method.reset(spec.sampler_seed)
-        policy.reset()
+        policy.reset(len(specs))
         observations = env.reset([(s.episode_id, s.seed) for s in specs])
-        episodes = [_Episode(spec, self._recorder(spec, identity, obs.instruction, run_dir, record, rerun_connect),
-                             getattr(policy, "decode_failures", 0))
+        episodes = [_Episode(spec, self._recorder(spec, identity, obs.instruction, run_dir, record, rerun_connect))
                     for spec, obs in zip(specs, observations, strict=True)]
         vision = policy.vision_attention_modules()
         recording = any(e.recorder is not None for e in episodes)
@@ -191,24 +186,24 @@ class EpisodeWorker:
                 stack.enter_context(capture)
             for step in range(env.task.max_steps):
                 started = time.perf_counter()
-                actions = np.stack([np.asarray(policy.act(obs, method), dtype=np.float64)
-                                    for obs, method in zip(observations, methods, strict=True)])
-                traces = [policy.last_trace]
+                actions = np.asarray(policy.act_batch(observations, methods), dtype=np.float64)
+                traces = list(policy.last_traces)
                 share = (time.perf_counter() - started) / len(specs)
                 next_observations, infos = env.step(actions)
+                called = [b for b, trace in enumerate(traces) if trace is not None]  # the vision batch's rows
                 for b, episode in enumerate(episodes):
                     episode.policy_seconds += share
                     record_ = StepRecord(step, traces[b], actions[b], asdict(infos[b]))
                     episode.steps.append(record_)
                     if episode.recorder is not None:
-                        attention = capture.latest[b].numpy() if capture is not None and traces[b] is not None \
+                        attention = capture.latest[called.index(b)].numpy() if capture is not None and b in called \
                             else None
                         episode.recorder.log_step(step, observations[b].image, actions[b], traces[b], attention,
                                                   record_.info)
                 observations = next_observations
             sim_seconds = env.sim_seconds()
-            decode_failures = getattr(policy, "decode_failures", 0)
-            rows = [e.row(identity, sim_seconds[b], decode_failures) for b, e in enumerate(episodes)]
+            failures = getattr(policy, "episode_decode_failures", [0] * len(specs))
+            rows = [e.row(identity, sim_seconds[b], failures[b]) for b, e in enumerate(episodes)]
             for episode, row in zip(episodes, rows, strict=True):
                 if episode.recorder is not None:
                     episode.recorder.finish(_outcome(row))

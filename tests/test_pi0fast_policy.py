@@ -88,13 +88,19 @@ def test_vision_temperature_applies_inside_generate(policy, observation):
     method = build_method("scale", sampled_positions=5)
     method.controller.gamma = 2.0
     module = policy.vision_attention_modules()[0]
-    original, seen = module.scale, []
-    handle = module.register_forward_hook(lambda m, args, output: seen.append(m.scale))
+    seen = []
+
+    def query_scaling(m, args, kwargs, output):  # the queries q_proj hands the attention, over the plain projection
+        hidden = args[0] if args else kwargs["hidden_states"]
+        seen.append(float((m.q_proj(hidden) / torch.nn.functional.linear(hidden, m.q_proj.weight, m.q_proj.bias))
+                          .mean()))
+
+    handle = module.register_forward_hook(query_scaling, with_kwargs=True)
     try:
         policy.predict_chunk(observation.image, observation.instruction, observation.state, method)
     finally:
         handle.remove()
-    assert seen == [original / 2.0] and module.scale == original
+    assert seen == [pytest.approx(1 / 2.0)] and not module.q_proj._forward_hooks
     assert policy.last_trace.gamma == 2.0
 
 
@@ -110,11 +116,11 @@ def test_structural_tokens_are_greedy_and_untraced(policy, observation, monkeypa
         return row
 
     state = {"step": 0}
-    monkeypatch.setattr(policy.model, "prefill", lambda embeds: (logits_for(0), None))
+    monkeypatch.setattr(policy.model, "prefill", lambda prefixes: (logits_for(0)[None], None))
 
-    def extend(token, cache):
+    def extend(tokens, generation):
         state["step"] += 1
-        return logits_for(state["step"])
+        return logits_for(state["step"])[None]
 
     monkeypatch.setattr(policy.model, "extend", extend)
     seen = []

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import json
 import logging
+from collections.abc import Sequence
 from pathlib import Path
 
 import torch
@@ -23,6 +24,7 @@ from torch import nn
 from transformers import DynamicCache, PaliGemmaForConditionalGeneration
 from transformers.initialization import no_init_weights
 
+from policies.batching import Generation, LeftPadding
 from policies.pi0fast.configuration import LEROBOT_WEIGHT_PREFIX, Pi0FastConfig
 
 logger = logging.getLogger(__name__)
@@ -79,7 +81,7 @@ class Pi0FastModel(nn.Module):
 
     @torch.no_grad()
     def embed_image(self, pixels: torch.Tensor) -> torch.Tensor:
-        """(1, 3, H, W) pixels in [-1, 1] → (1, image tokens, width) projected features."""
+        """(B, 3, H, W) pixels in [-1, 1] → (B, image tokens, width) projected features."""
         features = self.vision_tower(pixel_values=pixels.float()).last_hidden_state
         projector = self.paligemma.model.multi_modal_projector
         return projector(features.to(projector.linear.weight.dtype))
@@ -90,27 +92,35 @@ class Pi0FastModel(nn.Module):
         return self.language_model.embed_tokens(ids)
 
     @torch.no_grad()
-    def prefill(self, embeds: torch.Tensor) -> tuple[torch.Tensor, DynamicCache]:
-        """Runs the bidirectional prefix (1, L, width); returns the logits that choose the first token and the cache."""
-        cache = DynamicCache(config=self.paligemma.config.text_config)
-        positions = torch.arange(embeds.shape[1], device=embeds.device)[None]
-        return self._run(embeds, positions, cache), cache
+    def prefill(self, prefixes: Sequence[torch.Tensor]) -> tuple[torch.Tensor, Generation]:
+        """Runs B bidirectional prefixes (each (L_b, width) or (1, L_b, width)), left-padded to one length
+        (``policies.batching``); returns the logits (B, V) that choose each sample's first token and the state."""
+        prefixes = [p.reshape(-1, p.shape[-1]) for p in prefixes]
+        lengths = torch.tensor([len(p) for p in prefixes], device=prefixes[0].device)
+        length = int(lengths.max())
+        embeds = torch.stack([torch.nn.functional.pad(p, (0, 0, length - len(p), 0)) for p in prefixes])
+        padding, positions = LeftPadding.of(lengths, first_position=0)
+        state = Generation(DynamicCache(config=self.paligemma.config.text_config), padding)
+        mask = padding.prefill_mask(embeds.dtype) if padding.any else None
+        return self._run(embeds, positions, mask, state.cache), state
 
     @torch.no_grad()
-    def extend(self, token: int, cache: DynamicCache) -> torch.Tensor:
-        """Feeds one generated token through the cache; returns the logits that choose the next one."""
-        ids = torch.tensor([[token]], device=self.paligemma.lm_head.weight.device)
-        positions = torch.tensor([[cache.get_seq_length()]], device=ids.device)
-        return self._run(self.embed_text(ids), positions, cache)
+    def extend(self, tokens: Sequence[int], state: Generation) -> torch.Tensor:
+        """Feeds one generated token per sample through the cache; returns the logits (B, V) that choose the next."""
+        ids = torch.tensor([[int(t)] for t in tokens], device=self.paligemma.lm_head.weight.device)
+        embeds = self.embed_text(ids)
+        positions, mask = state.padding.step(embeds.dtype)
+        return self._run(embeds, positions, mask, state.cache)
 
-    def _run(self, embeds: torch.Tensor, positions: torch.Tensor, cache: DynamicCache) -> torch.Tensor:
+    def _run(self, embeds: torch.Tensor, positions: torch.Tensor, mask: torch.Tensor | None,
+             cache: DynamicCache) -> torch.Tensor:
         lm = self.language_model
         hidden = embeds
         rotary = lm.rotary_emb(hidden, positions)
         for layer in lm.layers:
-            hidden = layer(hidden, attention_mask=None, position_ids=positions, past_key_values=cache,
+            hidden = layer(hidden, attention_mask=mask, position_ids=positions, past_key_values=cache,
                            use_cache=True, position_embeddings=rotary, is_causal=False)
-        return self.paligemma.lm_head(lm.norm(hidden[:, -1:]))[0, -1].float()
+        return self.paligemma.lm_head(lm.norm(hidden[:, -1:]))[:, -1].float()
 
 
 def checkpoint_tensors(folder: Path) -> dict[str, tuple[Path, str, tuple[int, ...]]]:

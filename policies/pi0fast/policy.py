@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import logging
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -41,7 +41,7 @@ from policies.pi0fast.processing import (
 )
 from simpler_scale.attention import AttentionTemperature
 from simpler_scale.checkpoints import resolve_checkpoint, resolve_dtype
-from simpler_scale.methods import Chooser, DecodingMethod, Greedy, StepTrace
+from simpler_scale.methods import BatchChooser, Chooser, DecodingMethod, Greedy, MethodBatch, StepTrace, one_episode
 from simpler_scale.types import Observation
 from simpler_scale.vocab import VocabSlice
 
@@ -85,11 +85,8 @@ class Pi0FastPolicy:
                              f"FAST ids")
         self.fast_slice = VocabSlice.from_range("fast", start, stop)
         self.attention = AttentionTemperature(model.vision_attention_modules())
-        self.greedy = Greedy()
         self.missing_prefix = 0  # generations without the "Action:" part their format requires (decoded to zeros)
-        self.last_trace: StepTrace | None = None
-        self.last_generated: list[int] | None = None  # PaliGemma ids of the latest model call
-        self._queue: deque[np.ndarray] = deque()
+        self.reset()
 
     # ------------------------------------------------------------------------------------------- the Policy API
     @property
@@ -97,31 +94,76 @@ class Pi0FastPolicy:
         """Model calls whose tokens did not decode to a chunk (zeros were executed instead), since loading."""
         return self.fast.counts.failures + self.missing_prefix
 
-    def reset(self) -> None:
-        self._queue.clear()
-        self.greedy.reset()
-        self.last_trace = None
+    def reset(self, episodes: int = 1) -> None:
+        """Starts ``episodes`` episodes played side by side, each with its own action queue."""
+        self._queues: list[deque[np.ndarray]] = [deque() for _ in range(episodes)]
+        self.greedy = [Greedy() for _ in range(episodes)]
+        self.last_traces: list[StepTrace | None] = [None] * episodes
+        self.episode_decode_failures = [0] * episodes  # per episode, since reset: see ``decode_failures``
+        self.last_generated_batch: list[list[int]] = []  # PaliGemma ids of the latest model call, per sample
+
+    @property
+    def last_trace(self) -> StepTrace | None:
+        """The first episode's latest decision (the whole story when one episode is played)."""
+        return self.last_traces[0]
+
+    @property
+    def last_generated(self) -> list[int] | None:
+        """The first sample's PaliGemma ids of the latest model call."""
+        return self.last_generated_batch[0] if self.last_generated_batch else None
 
     def vision_attention_modules(self) -> list[nn.Module]:
         return self.model.vision_attention_modules()
 
+    def act_batch(self, observations: Sequence[Observation], methods: Sequence[DecodingMethod] | None = None
+                  ) -> np.ndarray:
+        """The (B, 7) env actions of the B episodes started by ``reset(B)``; the model runs, in one batched call,
+        for the episodes whose executed part of the last chunk is used up."""
+        if len(observations) != len(self._queues):
+            raise ValueError(f"{len(observations)} observations for {len(self._queues)} episodes; call "
+                             f"reset({len(observations)}) first")
+        methods = list(methods or self.greedy)
+        calling = [b for b, queue in enumerate(self._queues) if not queue]
+        self.last_traces = [None] * len(observations)
+        if calling:
+            chunks, traces, failures = self._predict([observations[b].image for b in calling],
+                                                     [observations[b].instruction for b in calling],
+                                                     [observations[b].state for b in calling],
+                                                     [methods[b] for b in calling])
+            for b, chunk, trace, failed in zip(calling, chunks, traces, failures, strict=True):
+                self._queues[b].extend(chunk[: self.execute_steps])
+                self.last_traces[b] = trace
+                self.episode_decode_failures[b] += failed
+        return np.stack([to_env_action(queue.popleft()) for queue in self._queues])
+
     def act(self, observation: Observation, method: DecodingMethod | None = None) -> np.ndarray:
-        """The 7-D env action; the model runs only when the executed part of the last chunk is used up."""
-        if self._queue:
-            self.last_trace = None
-        else:
-            chunk = self.predict_chunk(observation.image, observation.instruction, observation.state, method)
-            self._queue.extend(chunk[: self.execute_steps])
-        return to_env_action(self._queue.popleft())
+        """The 7-D env action of the one episode started by ``reset()``."""
+        return self.act_batch([observation], None if method is None else [method])[0]
+
+    def predict_chunks(self, images: Sequence[np.ndarray], instructions: Sequence[str],
+                       states: Sequence[np.ndarray], methods: Sequence[DecodingMethod] | None = None) -> np.ndarray:
+        """The un-normalised (B, chunk_size, action_dim) chunks of one batched call, before axis-angle / gripper
+        mapping; greedy unless methods are given. Sets ``last_traces``."""
+        methods = methods or [Greedy() for _ in images]
+        chunks, self.last_traces, _ = self._predict(images, instructions, states, methods)
+        return chunks
 
     def predict_chunk(self, image: np.ndarray, instruction: str, state: np.ndarray,
                       method: DecodingMethod | None = None) -> np.ndarray:
-        """The un-normalised (chunk_size, action_dim) chunk for one frame, before axis-angle / gripper mapping;
-        greedy unless a method is given. Sets ``last_trace``."""
-        inputs = self.prepare(image, instruction, state)
-        generated, self.last_trace = (method or self.greedy).decode(self.generator(inputs), self.attention)
-        self.last_generated = generated
-        return self.unnormalize(self.decode_actions(generated))
+        """``predict_chunks`` for one frame: the (chunk_size, action_dim) chunk. Sets ``last_trace``."""
+        return self.predict_chunks([image], [instruction], [state], None if method is None else [method])[0]
+
+    def _predict(self, images, instructions, states, methods) -> tuple[np.ndarray, list[StepTrace], list[bool]]:
+        """Chunks, traces and whether each sample's generation failed to decode (zeros were returned)."""
+        inputs = [self.prepare(*observation) for observation in zip(images, instructions, states, strict=True)]
+        generated, traces = MethodBatch(methods).decode(self.batch_generator(inputs), self.attention)
+        self.last_generated_batch = generated
+        chunks, failures = [], []
+        for ids in generated:
+            before = self.decode_failures
+            chunks.append(self.unnormalize(self.decode_actions(ids)))
+            failures.append(self.decode_failures > before)
+        return np.stack(chunks), traces, failures
 
     # ------------------------------------------------------------------------------------------- the pieces
     def prepare(self, image: np.ndarray, instruction: str, state: np.ndarray) -> PreparedInputs:
@@ -137,37 +179,57 @@ class Pi0FastPolicy:
         pixels = image_pixels(image, self.config.image_size).to(self.device)
         return PreparedInputs(pixels, normalized, prompt, ids, mask)
 
-    def generator(self, inputs: PreparedInputs) -> Callable[[Chooser], list[int]]:
-        """``generate(choose)`` for one model call: returns the generated PaliGemma ids."""
+    def _prefix_ids(self, inputs: PreparedInputs) -> list[int]:
         prefix_ids = [i for i, valid in zip(inputs.prompt_ids, inputs.prompt_mask, strict=True) if valid]
         if self.config.prompt_format == "lerobot":
             prefix_ids.append(self.text.bos_id)  # LeRobot generates from a BOS placed after the (dropped) padding
+        return prefix_ids
+
+    def batch_generator(self, inputs: Sequence[PreparedInputs]) -> Callable[[BatchChooser], list[list[int]]]:
+        """``generate(choose)`` for one batched model call: returns each sample's generated PaliGemma ids.
+
+        Every sample runs its own format logic (structural prefix, FAST positions) and stops at its own terminator;
+        samples that stopped leave ``choose`` (their rows still ride along in the batch, fed their terminator).
+        """
+        prefixes = [self._prefix_ids(i) for i in inputs]
         terminators = {self.text.end_id, self.text.eos_id}
         action_prefix = self.text.action_prefix_ids
+        batch = len(inputs)
 
-        def generate(choose: Chooser) -> list[int]:
+        def generate(choose: BatchChooser) -> list[list[int]]:
             model = self.model
-            image = model.embed_image(inputs.pixels)
-            text = model.embed_text(torch.tensor([prefix_ids], device=self.device))
-            logits, cache = model.prefill(torch.cat([image, text.to(image.dtype)], dim=1))
-            generated: list[int] = []
-            fast_positions = 0
+            images = model.embed_image(torch.cat([i.pixels for i in inputs]))
+            text = [model.embed_text(torch.tensor([ids], device=self.device))[0] for ids in prefixes]
+            logits, state = model.prefill([torch.cat([image, t.to(image.dtype)]) for image, t in zip(images, text,
+                                                                                                       strict=True)])
+            generated: list[list[int]] = [[] for _ in range(batch)]
+            fast_positions = [0] * batch
+            running = list(range(batch))
             for step in range(self.config.max_decoding_steps):
-                top = int(logits.argmax())
-                in_prefix = fast_positions == 0 and len(generated) < len(action_prefix) \
-                    and generated == action_prefix[: len(generated)] and top == action_prefix[len(generated)]
-                if in_prefix or top in terminators:
-                    token = choose(fast_positions, logits, None)
-                else:
-                    token = choose(fast_positions, logits, self.fast_slice)
-                    fast_positions += 1
-                generated.append(token)
-                if token in terminators or step == self.config.max_decoding_steps - 1:
+                tops = logits[running].argmax(-1).tolist()
+                vocabs = []
+                for b, top in zip(running, tops, strict=True):
+                    done = generated[b]
+                    in_prefix = fast_positions[b] == 0 and len(done) < len(action_prefix) \
+                        and done == action_prefix[: len(done)] and top == action_prefix[len(done)]
+                    vocabs.append(None if in_prefix or top in terminators else self.fast_slice)
+                positions = [fast_positions[b] for b in running]
+                tokens = choose(positions, logits[running], vocabs, running)
+                for b, token, vocab in zip(running, tokens, vocabs, strict=True):
+                    generated[b].append(token)
+                    fast_positions[b] += vocab is not None
+                running = [b for b in running if generated[b][-1] not in terminators]
+                if not running or step == self.config.max_decoding_steps - 1:
                     break
-                logits = model.extend(token, cache)
+                logits = model.extend([g[-1] for g in generated], state)
             return generated
 
         return generate
+
+    def generator(self, inputs: PreparedInputs) -> Callable[[Chooser], list[int]]:
+        """``batch_generator`` for one sample, asking ``choose(position, logits (V,), vocab)``."""
+        generate = self.batch_generator([inputs])
+        return lambda choose: generate(one_episode(choose))[0]
 
     def fast_ids(self, generated: list[int]) -> list[int] | None:
         """The FAST ids of a generation, extracted as the configured format does; None when it has no action part."""

@@ -56,7 +56,10 @@ class ScriptedExpert:
         self.last_trace = None
         self.reset()
 
-    def reset(self) -> None:
+    def reset(self, episodes: int = 1) -> None:
+        """Starts ``episodes`` episodes played side by side: this object is the first, each other has its own."""
+        self._others = [ScriptedExpert(self.config) for _ in range(episodes - 1)]
+        self.last_traces = [None] * episodes
         self.phase = "approach"
         self.attempts = 1
         self._phase_steps = 0
@@ -66,6 +69,14 @@ class ScriptedExpert:
 
     def vision_attention_modules(self) -> list:
         return []
+
+    def act_batch(self, observations, methods=None) -> np.ndarray:
+        """The (B, 7) next actions of the B episodes started by ``reset(B)``, each from its own expert state."""
+        experts = [self, *self._others]
+        if len(observations) != len(experts):
+            raise ValueError(f"{len(observations)} observations for {len(experts)} episodes; call "
+                             f"reset({len(observations)}) first")
+        return np.stack([expert.act(observation) for expert, observation in zip(experts, observations, strict=True)])
 
     def act(self, observation, method=None) -> np.ndarray:
         """The next 7-D action; ``method`` is accepted for the Policy interface and ignored (nothing is decoded)."""

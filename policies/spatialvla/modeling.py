@@ -18,7 +18,7 @@ Facts of the original implementation this reproduces (SpatialVLA/SpatialVLA ``mo
 from __future__ import annotations
 
 import json
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -29,6 +29,7 @@ from torch import nn
 from transformers import DynamicCache, Gemma2ForCausalLM, SiglipVisionModel, ZoeDepthForDepthEstimation
 from transformers.initialization import no_init_weights
 
+from policies.batching import Generation, LeftPadding
 from policies.spatialvla.configuration import SpatialVLAConfig
 
 ZOE_INPUT_SIZE = 384  # the original resizes the padded image to 384×384 for ZoeDepth
@@ -157,33 +158,39 @@ class SpatialVLAModel(nn.Module):
             use_cache=True,
             logits_to_keep=1,
         )
-        return output.logits[0, -1]
+        return output.logits[:, -1]
 
-    def prefill(self, input_ids: torch.Tensor, image_features: torch.Tensor) -> tuple[torch.Tensor, DynamicCache]:
-        """Runs the (1, L) prompt with the image rows in place; returns the last position's logits and the cache."""
-        input_ids = input_ids.to(self.device)
-        length = input_ids.shape[1]
+    def prefill(self, prompts: Sequence[torch.Tensor], image_features: torch.Tensor) -> tuple[torch.Tensor, Generation]:
+        """Runs B prompts (each (L_b,) or (1, L_b)) with their image rows in place, left-padded to one length
+        (``policies.batching``); returns the last position's logits (B, V) and the decoding state."""
+        prompts = [p.reshape(-1).to(self.device) for p in prompts]
+        if len(prompts) != image_features.shape[0]:
+            raise ValueError(f"{len(prompts)} prompts for {image_features.shape[0]} images")
+        lengths = torch.tensor([len(p) for p in prompts], device=self.device)
+        length = int(lengths.max())
         if length >= self.config.text.sliding_window:
             raise ValueError(f"a {length}-token prompt does not fit Gemma2's {self.config.text.sliding_window} window")
+        padding, positions = LeftPadding.of(lengths, first_position=1)  # the original's positions are 1-based
+        input_ids = torch.stack([F.pad(p, (length - len(p), 0), value=self.config.text.pad_token_id or 0)
+                                 for p in prompts])
         embeddings = self._embed(input_ids)
-        image_rows = input_ids == self.config.image_token_index
+        image_rows = (input_ids == self.config.image_token_index) & ~padding.padding
         if int(image_rows.sum()) != image_features.shape[0] * image_features.shape[1]:
-            raise ValueError(f"the prompt has {int(image_rows.sum())} image tokens (id {self.config.image_token_index}), "
-                             f"the image gives {image_features.shape[0] * image_features.shape[1]} features")
+            raise ValueError(f"the prompts have {int(image_rows.sum())} image tokens (id "
+                             f"{self.config.image_token_index}), the images give "
+                             f"{image_features.shape[0] * image_features.shape[1]} features")
         embeddings = embeddings.masked_scatter(image_rows.unsqueeze(-1), image_features.to(embeddings.dtype))
-        bidirectional = torch.zeros(1, 1, length, length, dtype=embeddings.dtype, device=self.device)
-        positions = torch.arange(1, length + 1, device=self.device).unsqueeze(0)
-        cache = DynamicCache(config=self.config.text)
-        return self._logits(embeddings, positions, bidirectional, cache), cache
+        state = Generation(DynamicCache(config=self.config.text), padding)
+        return self._logits(embeddings, positions, padding.prefill_mask(embeddings.dtype), state.cache), state
 
-    def decode_step(self, token_id: int, cache: DynamicCache) -> torch.Tensor:
-        """Feeds one chosen token through the cache (attending to everything before it); returns the next logits."""
-        position = cache.get_seq_length() + 1
-        if position >= self.config.text.sliding_window:
+    def decode_step(self, token_ids: Sequence[int], state: Generation) -> torch.Tensor:
+        """Feeds one chosen token per sample through the cache (attending to everything before it but the
+        padding); returns the next logits (B, V)."""
+        if int(state.padding.next_positions.max()) >= self.config.text.sliding_window:
             raise ValueError(f"the sequence outgrew Gemma2's {self.config.text.sliding_window}-token window")
-        ids = torch.tensor([[token_id]], device=self.device)
-        positions = torch.tensor([[position]], device=self.device)
-        return self._logits(self._embed(ids), positions, None, cache)
+        embeddings = self._embed(torch.tensor([[int(t)] for t in token_ids], device=self.device))
+        positions, mask = state.padding.step(embeddings.dtype)
+        return self._logits(embeddings, positions, mask, state.cache)
 
 
 # --- construction and loading -----------------------------------------------------------------------------------

@@ -8,7 +8,7 @@ env's [xyz, axis-angle, ±1 gripper].
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from pathlib import Path
 
 import numpy as np
@@ -27,7 +27,15 @@ from policies.spatialvla.processing import (
 from simpler_scale.attention import AttentionTemperature
 from simpler_scale.checkpoints import resolve_checkpoint, resolve_dtype
 from simpler_scale.ensemble import ActionEnsembler
-from simpler_scale.methods import Chooser, DecodingMethod, StepTrace, build_method
+from simpler_scale.methods import (
+    BatchChooser,
+    Chooser,
+    DecodingMethod,
+    MethodBatch,
+    StepTrace,
+    build_method,
+    one_episode,
+)
 from simpler_scale.types import Observation
 
 DEFAULT_CHECKPOINT = "IPEC-COMMUNITY/spatialvla-4b-224-pt"
@@ -38,6 +46,11 @@ PIXEL_DTYPE = torch.bfloat16
 
 
 class SpatialVLAPolicy:
+    """One model call per control step for a batch of episodes (``reset(episodes)``), each with its own ensembler.
+
+    ``act(observation, method)`` is the batch of one; ``act_batch(observations, methods)`` plays B episodes.
+    """
+
     name = "spatialvla"
 
     def __init__(self, model: SpatialVLAModel, processor: SpatialVLAProcessor, checkpoint: str, *,
@@ -50,59 +63,89 @@ class SpatialVLAPolicy:
         self.processor = processor
         self.checkpoint = checkpoint
         self.pixel_dtype = pixel_dtype
-        self.ensembler = ActionEnsembler(horizon=ENSEMBLE_HORIZON, temp=ENSEMBLE_TEMP)
         self.attention = AttentionTemperature(model.vision_attention_modules())
-        self.greedy = build_method("greedy")
-        self.last_trace: StepTrace | None = None
-        self.last_chunk: np.ndarray | None = None  # the latest call's un-normalised (4, 7) chunk, for recorders
+        self.reset()
 
-    def reset(self) -> None:
-        self.ensembler.reset()
-        self.greedy.reset()
-        self.last_trace = None
-        self.last_chunk = None
+    def reset(self, episodes: int = 1) -> None:
+        """Starts ``episodes`` episodes played side by side (fresh ensemblers, greedy defaults, no traces)."""
+        self.ensemblers = [ActionEnsembler(horizon=ENSEMBLE_HORIZON, temp=ENSEMBLE_TEMP) for _ in range(episodes)]
+        self.greedy = [build_method("greedy") for _ in range(episodes)]
+        self.last_traces: list[StepTrace | None] = [None] * episodes
+        self.last_chunks: np.ndarray | None = None  # the latest call's un-normalised (B, 4, 7) chunks, for recorders
+
+    @property
+    def last_trace(self) -> StepTrace | None:
+        """The first episode's latest decision (the whole story when one episode is played)."""
+        return self.last_traces[0]
+
+    @property
+    def last_chunk(self) -> np.ndarray | None:
+        return None if self.last_chunks is None else self.last_chunks[0]
 
     def vision_attention_modules(self) -> list[nn.Module]:
         """Every SigLIP self-attention module (ZoeDepth's attention is not part of the vision temperature)."""
         return self.model.vision_attention_modules()
 
-    def token_loop(self, image: np.ndarray, instruction: str) -> Callable[[Chooser], list[int]]:
-        """The ``generate(choose)`` of one model call on this observation.
+    def batch_token_loop(self, images: Sequence[np.ndarray], instructions: Sequence[str]
+                         ) -> Callable[[BatchChooser], list[list[int]]]:
+        """The ``generate(choose)`` of one model call on B observations.
 
-        The image is encoded inside, so a method's vision temperature applies; each of the 12 positions offers the
-        full-vocabulary logits (float32, on the CPU where the methods' generators live) with its factor's slice,
-        and the chosen id is fed back through the KV cache. Returns the 12 chosen ids.
+        The images are encoded inside (SigLIP, ZoeDepth and Ego3D batched), so each sample's vision temperature
+        applies; each of the 12 positions offers the full-vocabulary logits (B, V) (float32, on the CPU where the
+        methods' generators live) with its factor's slice, and the chosen ids are fed back through the KV cache.
+        Returns the 12 chosen ids of each sample.
         """
-        pixels = self.processor.pixel_values(image).to(self.pixel_dtype)
-        prompt = self.processor.prompt_ids(instruction)
+        if len(images) != len(instructions) or not images:
+            raise ValueError(f"one instruction per image: got {len(images)} images, {len(instructions)} instructions")
+        pixels = torch.cat([self.processor.pixel_values(image) for image in images]).to(self.pixel_dtype)
+        prompts = [self.processor.prompt_ids(instruction) for instruction in instructions]
         intrinsic = self.processor.intrinsic
         positions = self.processor.num_action_tokens
         slice_for = self.processor.action_tokenizer.slice_for
+        batch = len(images)
 
-        def generate(choose: Chooser) -> list[int]:
+        def generate(choose: BatchChooser) -> list[list[int]]:
             ids = []
             with torch.inference_mode():
-                logits, cache = self.model.prefill(prompt, self.model.image_features(pixels, intrinsic))
+                logits, state = self.model.prefill(prompts, self.model.image_features(pixels, intrinsic))
                 for position in range(positions):
-                    ids.append(int(choose(position, logits.float().cpu(), slice_for(position))))
+                    ids.append(choose([position] * batch, logits.float().cpu(), [slice_for(position)] * batch))
                     if position + 1 < positions:
-                        logits = self.model.decode_step(ids[-1], cache)
-            return ids
+                        logits = self.model.decode_step(ids[-1], state)
+            return [list(sample) for sample in zip(*ids, strict=True)]
 
         return generate
 
-    def _chunk(self, image: np.ndarray, instruction: str, method: DecodingMethod) -> np.ndarray:
-        ids, self.last_trace = method.decode(self.token_loop(image, instruction), self.attention)
-        self.last_chunk = self.processor.decode_actions(ids)[1]
-        return self.last_chunk
+    def token_loop(self, image: np.ndarray, instruction: str) -> Callable[[Chooser], list[int]]:
+        """``batch_token_loop`` for one observation, asking ``choose(position, logits (V,), vocab)``."""
+        generate = self.batch_token_loop([image], [instruction])
+        return lambda choose: generate(one_episode(choose))[0]
+
+    def predict_chunks(self, images: Sequence[np.ndarray], instructions: Sequence[str],
+                       methods: Sequence[DecodingMethod]) -> np.ndarray:
+        """The un-normalised (B, 4, 7) chunks of one batched call, before ensembling and the env mapping."""
+        ids, self.last_traces = MethodBatch(methods).decode(self.batch_token_loop(images, instructions),
+                                                            self.attention)
+        self.last_chunks = np.stack([self.processor.decode_actions(sample)[1] for sample in ids])
+        return self.last_chunks
 
     def predict_chunk(self, image: np.ndarray, instruction: str) -> np.ndarray:
         """The greedy, un-normalised (4, 7) chunk for one image, before ensembling and the env mapping."""
-        return self._chunk(image, instruction, self.greedy)
+        return self.predict_chunks([image], [instruction], self.greedy[:1])[0]
+
+    def act_batch(self, observations: Sequence[Observation], methods: Sequence[DecodingMethod] | None = None
+                  ) -> np.ndarray:
+        """The (B, 7) env actions of the B episodes started by ``reset(B)``; ``methods`` default to greedy."""
+        if len(observations) != len(self.ensemblers):
+            raise ValueError(f"{len(observations)} observations for {len(self.ensemblers)} episodes; call "
+                             f"reset({len(observations)}) first")
+        chunks = self.predict_chunks([o.image for o in observations], [o.instruction for o in observations],
+                                     methods or self.greedy)
+        return np.stack([to_env_action(ensembler.add(chunk)) for ensembler, chunk in zip(self.ensemblers, chunks,
+                                                                                          strict=True)])
 
     def act(self, observation: Observation, method: DecodingMethod | None = None) -> np.ndarray:
-        chunk = self._chunk(observation.image, observation.instruction, method or self.greedy)
-        return to_env_action(self.ensembler.add(chunk))
+        return self.act_batch([observation], None if method is None else [method])[0]
 
 
 def check_compatible(config: SpatialVLAConfig, processor: SpatialVLAProcessor) -> None:
