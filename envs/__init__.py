@@ -4,8 +4,9 @@ Importing ``envs`` does not import ManiSkill; ``make_env`` does, after pointing 
 Conventions (frames, action, outcome metrics, assets) are documented in ``envs/README.md``.
 """
 
+from envs.batched import EnvWorkerError, make_batched_env
 from envs.bridge import BridgeEnv, StepInfo, make_env
 from envs.tasks import DEFAULT_EPISODES, TASKS, Task, UnknownTaskError, get_task, parse_episodes
 
-__all__ = ["DEFAULT_EPISODES", "TASKS", "BridgeEnv", "StepInfo", "Task", "UnknownTaskError", "get_task", "make_env",
-           "parse_episodes"]
+__all__ = ["DEFAULT_EPISODES", "TASKS", "BridgeEnv", "EnvWorkerError", "StepInfo", "Task", "UnknownTaskError",
+           "get_task", "make_batched_env", "make_env", "parse_episodes"]

@@ -1,11 +1,18 @@
 """B episodes of one task stepped in lock-step behind one interface (the batched runner's env side).
 
 Every Bridge episode runs to the task's step limit, so the episodes of a batch start and end together.
-``make_batched_env`` picks the implementation: in this process for one slot (a subprocess would only add pickling).
+``make_batched_env`` picks the implementation:
+- one slot: ``SerialEnvs`` in this process (a subprocess would only add pickling and a second ManiSkill import);
+- CPU sim, B > 1: ``ProcessEnvs``, one ``BridgeEnv`` per worker process (ManiSkill's CPU backend has one env per
+  instance), stepped in parallel; observations come back pickled through a pipe (a 480×640 frame is ~1 ms);
+- GPU sim: ``ManiSkillBatchedEnv``, ManiSkill's own ``num_envs=B`` env with one episode id per sub-env.
 """
 
 from __future__ import annotations
 
+import contextlib
+import multiprocessing
+import traceback
 from collections.abc import Sequence
 
 import numpy as np
@@ -53,14 +60,124 @@ class SerialEnvs:
         self.envs = []
 
 
+class EnvWorkerError(RuntimeError):
+    """A worker process failed or died; the message names the episode it was playing."""
+
+
+def _serve(connection, task_name: str, settings: dict) -> None:
+    """A worker process: one BridgeEnv, driven by ("reset", (episode_id, seed)) / ("step", action) / ("close",)."""
+    env = None
+    try:
+        env = make_env(task_name, **settings)
+        connection.send(("ok", None))
+        while True:
+            command, *args = connection.recv()
+            if command == "close":
+                break
+            if command == "reset":
+                episode_id, seed = args[0]
+                connection.send(("ok", (env.reset(episode_id=episode_id, seed=seed), env.sim_seconds)))
+            else:
+                observation, info = env.step(args[0])
+                connection.send(("ok", (observation, info, env.sim_seconds)))
+    except (EOFError, KeyboardInterrupt):
+        pass
+    except BaseException:  # reported to the parent, which names the episode
+        connection.send(("error", traceback.format_exc()))
+    finally:
+        if env is not None:
+            env.close()
+        connection.close()
+
+
+class ProcessEnvs:
+    """``size`` BridgeEnvs, one per worker process (spawned: no simulator state is forked), stepped in parallel."""
+
+    def __init__(self, task: Task, size: int, **settings):
+        self.task = task
+        context = multiprocessing.get_context("spawn")
+        self._connections, self._processes = [], []
+        self._episodes: list[tuple[int, int] | None] = [None] * size
+        self._sim_seconds = [0.0] * size
+        try:
+            for slot in range(size):
+                parent, child = context.Pipe()
+                process = context.Process(target=_serve, args=(child, task.name, settings), daemon=True,
+                                          name=f"env-{task.name}-{slot}")
+                process.start()
+                child.close()
+                self._connections.append(parent)
+                self._processes.append(process)
+            self._gather(range(size), "start")
+        except BaseException:
+            self.close()
+            raise
+
+    @property
+    def size(self) -> int:
+        return len(self._connections)
+
+    def _gather(self, slots, doing: str) -> list:
+        results = []
+        for slot in slots:
+            try:
+                status, payload = self._connections[slot].recv()
+            except (EOFError, ConnectionError, OSError):
+                self._processes[slot].join(timeout=5)
+                status, payload = "died", f"exit code {self._processes[slot].exitcode}"
+            if status != "ok":
+                episode = self._episodes[slot]
+                what = (f"{self.task.name} episode {episode[0]} seed {episode[1]}" if episode is not None
+                        else f"{self.task.name}")
+                raise EnvWorkerError(f"the env worker process of {what} (slot {slot}) {status} during {doing}: "
+                                     f"{payload.strip()}")
+            results.append(payload)
+        return results
+
+    def reset(self, episodes: Sequence[tuple[int, int]]) -> list[Observation]:
+        _check_count(len(episodes), self.size)
+        self._episodes = [*map(tuple, episodes), *[None] * (self.size - len(episodes))]
+        for slot, episode in enumerate(episodes):
+            self._connections[slot].send(("reset", tuple(episode)))
+        results = self._gather(range(len(episodes)), "reset")
+        self._sim_seconds = [seconds for _, seconds in results]
+        return [observation for observation, _ in results]
+
+    def step(self, actions: np.ndarray) -> tuple[list[Observation], list[StepInfo]]:
+        actions = np.asarray(actions, dtype=np.float64)
+        for slot, action in enumerate(actions):
+            self._connections[slot].send(("step", action))
+        results = self._gather(range(len(actions)), "step")
+        self._sim_seconds[:len(results)] = [seconds for *_, seconds in results]
+        return [observation for observation, _, _ in results], [info for _, info, _ in results]
+
+    def sim_seconds(self) -> list[float]:
+        return list(self._sim_seconds)
+
+    def close(self) -> None:
+        for connection in self._connections:
+            with contextlib.suppress(BrokenPipeError, OSError):
+                connection.send(("close",))
+        for process in self._processes:
+            process.join(timeout=30)
+            if process.is_alive():
+                process.kill()
+                process.join()
+        for connection in self._connections:
+            connection.close()
+        self._connections, self._processes = [], []
+
+
 def _check_count(count: int, size: int) -> None:
     if not 1 <= count <= size:
         raise ValueError(f"a batch holds 1..{size} episodes, got {count}")
 
 
-def make_batched_env(task: Task | str, size: int, **settings) -> SerialEnvs:
+def make_batched_env(task: Task | str, size: int, **settings) -> SerialEnvs | ProcessEnvs:
     """``size`` lock-step slots of ``task``; ``settings`` are ``make_env``'s (the config's ``env`` section)."""
     task = get_task(task) if isinstance(task, str) else task
     if size < 1:
         raise ValueError(f"batch size must be >= 1, got {size}")
-    return SerialEnvs(task, size, **settings)
+    if size == 1:
+        return SerialEnvs(task, size, **settings)
+    return ProcessEnvs(task, size, **settings)
