@@ -45,3 +45,68 @@ def test_worker_returns_rows_and_one_step_record_per_env_step(tmp_path):
     assert [s.info["elapsed_steps"] for s in result.steps] == list(range(1, 61))
     assert (tmp_path / "recordings" / "carrot" / "episode000_seed0.rrd").stat().st_size > 0
     assert np.isfinite(np.stack([s.action for s in result.steps])).all()
+
+
+ROW_KEYS = ("success", "steps", "first_success_step", "any_grasped", "any_consecutive_grasp", "model_calls",
+            "decode_failures")
+
+
+def assert_rows_equal(sequential, batched):
+    for alone, together in zip(sequential, batched, strict=True):
+        assert alone.spec == together.spec
+        assert {k: alone.row[k] for k in ROW_KEYS} == {k: together.row[k] for k in ROW_KEYS}, alone.spec
+        for key in ("u_mean", "gamma_mean"):
+            assert (alone.row[key] is None) == (together.row[key] is None)
+            if alone.row[key] is not None:
+                assert together.row[key] == pytest.approx(alone.row[key], abs=1e-4), (alone.spec, key)
+        assert [s.trace is None for s in alone.steps] == [s.trace is None for s in together.steps]
+
+
+def play_both_ways(policy: str, method: str, batch_size: int, task: str = "carrot"):
+    """The same specs played one at a time and as one batch, by one worker (so both share its envs)."""
+    config = {**resolve(policy), "checkpoint": "tiny" if policy != "scripted" else None, "method": method}
+    identity = RunIdentity(policy, str(config["checkpoint"]), method, "test", "test")
+    specs = [EpisodeSpec(task, episode_id, 0) for episode_id in range(batch_size)]
+    worker = EpisodeWorker(policy_settings(config), config["env"], batch_size=batch_size)
+    try:
+        play = dict(config=config, identity=identity, run_dir=None, record=False)
+        sequential = [worker.play([spec], **play)[0] for spec in specs]
+        batched = worker.play(specs, **play)
+    finally:
+        worker.close()
+    return sequential, batched
+
+
+@pytest.mark.sim
+def test_a_batch_of_two_gives_the_rows_of_one_at_a_time():
+    assert_rows_equal(*play_both_ways("spatialvla", "scale", batch_size=2))
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+@pytest.mark.parametrize("policy", ["spatialvla", "pi0fast"])
+@pytest.mark.parametrize("method", ["greedy", "scale", "sampling"])
+def test_a_batch_of_four_gives_the_rows_of_one_at_a_time(policy, method):
+    assert_rows_equal(*play_both_ways(policy, method, batch_size=4))
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_the_scripted_expert_keeps_its_successes_batched():
+    sequential, batched = play_both_ways("scripted", "greedy", batch_size=4)
+    assert_rows_equal(sequential, batched)
+    assert sum(r.row["success"] for r in batched) >= 3
+
+
+@pytest.mark.sim
+def test_a_dead_env_worker_names_its_episode():
+    from envs import EnvWorkerError, make_batched_env
+
+    envs = make_batched_env("carrot", 2)
+    try:
+        envs.reset([(3, 1), (4, 1)])
+        envs._processes[1].kill()
+        with pytest.raises(EnvWorkerError, match=r"carrot episode 4 seed 1 \(slot 1\) died during step"):
+            envs.step(np.zeros((2, 7)))
+    finally:
+        envs.close()
