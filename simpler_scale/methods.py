@@ -37,7 +37,7 @@ import torch
 from simpler_scale.attention import AttentionTemperature
 from simpler_scale.decoding import adaptive_temperature, sample_temperature, top_k_logits, top_p_logits
 from simpler_scale.scale import AttentionController
-from simpler_scale.uncertainty import DEFAULT_EPS, NORMALIZED_METRICS, max_prob_uncertainty, self_uncertainty
+from simpler_scale.uncertainty import DEFAULT_EPS, NORMALIZED_METRICS, self_uncertainty
 from simpler_scale.vocab import VocabSlice
 
 Chooser = Callable[[int, torch.Tensor, VocabSlice | None], int]
@@ -225,7 +225,8 @@ class MethodBatch:
             for vocab, rows in groups.values():
                 restricted = vocab.restrict(logits if len(rows) == len(logits) else logits[rows])
                 u = self_uncertainty(restricted, method.eps)
-                p_max = 1.0 - max_prob_uncertainty(restricted)
+                wide = restricted.double()  # (validated by self_uncertainty above)
+                p_max = (wide.amax(-1) - torch.logsumexp(wide, -1)).exp()
                 active = [method.is_active(positions[row]) for row in rows]
                 drawn = [i for i, a in enumerate(active) if sample and a]
                 taus: dict[int, float] = {}
