@@ -12,12 +12,14 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing
+import time
 import traceback
 from collections.abc import Sequence
 
 import numpy as np
 
 from envs.bridge import BridgeEnv, StepInfo, make_env
+from envs.frames import axis_angle_to_controller_euler
 from envs.tasks import Task, get_task
 from simpler_scale.types import Observation
 
@@ -168,16 +170,86 @@ class ProcessEnvs:
         self._connections, self._processes = [], []
 
 
+class ManiSkillBatchedEnv:
+    """ManiSkill's own ``num_envs=size`` Bridge env on the GPU sim, one episode id per sub-env (as SimplerEnv's
+    ManiSkill3 evaluation batches). CPU and GPU physics differ slightly, so its rows are not those of the CPU sim.
+    Idle sub-envs (a last batch smaller than ``size``) replay the first episode and get zero actions."""
+
+    def __init__(self, task: Task, size: int, **settings):
+        self.task = task
+        self._size = size
+        self.env = make_env(task, **settings, num_envs=size)
+        self._count = 0
+        self._sim_seconds = 0.0
+
+    @property
+    def size(self) -> int:
+        return self._size
+
+    def reset(self, episodes: Sequence[tuple[int, int]]) -> list[Observation]:
+        import torch
+
+        _check_count(len(episodes), self.size)
+        padded = [*episodes, *[episodes[0]] * (self.size - len(episodes))]
+        for episode_id, _ in padded:
+            if not 0 <= episode_id < self.task.num_setups:
+                raise ValueError(f"episode_id must be in 0..{self.task.num_setups - 1} for {self.task.name!r}")
+        env = self.env
+        started = time.perf_counter()
+        raw, _ = env._env.reset(seed=[int(seed) for _, seed in padded],
+                                options={"episode_id": torch.tensor([int(e) for e, _ in padded])})
+        self._count, env.steps_taken = len(episodes), 0
+        self._episodes = list(episodes)
+        instructions = env.unwrapped.get_language_instruction()
+        observations = [self._observation(raw, i, instructions[i]) for i in range(self._count)]
+        self._sim_seconds = time.perf_counter() - started
+        self._instructions = instructions
+        return observations
+
+    def _observation(self, raw: dict, index: int, instruction: str) -> Observation:
+        env = self.env
+        env.episode_id, env.seed = self._episodes[index]
+        env.instruction = instruction
+        return env._observation(raw, index)
+
+    def step(self, actions: np.ndarray) -> tuple[list[Observation], list[StepInfo]]:
+        import torch
+
+        env = self.env
+        if env.steps_taken >= self.task.max_steps:
+            raise RuntimeError(f"the batch already ran its {self.task.max_steps} steps; call reset()")
+        actions = np.asarray(actions, dtype=np.float64)
+        full = np.zeros((self.size, 7))
+        full[: len(actions)] = actions
+        controller = np.concatenate([full[:, :3], np.stack([axis_angle_to_controller_euler(a) for a in full[:, 3:6]]),
+                                     full[:, 6:]], axis=1)
+        started = time.perf_counter()
+        raw, _, _, _, info = env._env.step(torch.as_tensor(controller, dtype=torch.float32))
+        env.steps_taken += 1
+        observations = [self._observation(raw, i, self._instructions[i]) for i in range(self._count)]
+        self._sim_seconds += time.perf_counter() - started
+        return observations, [env._step_info(info, i) for i in range(self._count)]
+
+    def sim_seconds(self) -> list[float]:
+        """The batch's wall time, shared equally by its episodes."""
+        return [self._sim_seconds / max(self._count, 1)] * self._count
+
+    def close(self) -> None:
+        self.env.close()
+
+
 def _check_count(count: int, size: int) -> None:
     if not 1 <= count <= size:
         raise ValueError(f"a batch holds 1..{size} episodes, got {count}")
 
 
-def make_batched_env(task: Task | str, size: int, **settings) -> SerialEnvs | ProcessEnvs:
+def make_batched_env(task: Task | str, size: int, **settings) -> SerialEnvs | ProcessEnvs | ManiSkillBatchedEnv:
     """``size`` lock-step slots of ``task``; ``settings`` are ``make_env``'s (the config's ``env`` section)."""
     task = get_task(task) if isinstance(task, str) else task
     if size < 1:
         raise ValueError(f"batch size must be >= 1, got {size}")
+    if settings.get("sim_backend", "cpu") != "cpu":
+        return ManiSkillBatchedEnv(task, size, **settings)
     if size == 1:
         return SerialEnvs(task, size, **settings)
     return ProcessEnvs(task, size, **settings)

@@ -117,45 +117,54 @@ class BridgeEnv:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def _step_info(self, info: dict) -> StepInfo:
+    def _step_info(self, info: dict, index: int = 0) -> StepInfo:
+        """Sub-env ``index``'s flags (0 for the CPU backend's single env; ``envs.batched`` reads the others)."""
+
         def flag(key: str) -> bool:
-            return bool(info[key].reshape(-1)[0].item())
+            return bool(info[key].reshape(-1)[index].item())
 
         return StepInfo(success=flag("success"), src_on_target=flag("src_on_target"),
                         is_src_obj_grasped=flag("is_src_obj_grasped"), consecutive_grasp=flag("consecutive_grasp"),
-                        grasping=bool(self.unwrapped.consecutive_grasp.reshape(-1)[0].item() > 0),
+                        grasping=bool(self.unwrapped.consecutive_grasp.reshape(-1)[index].item() > 0),
                         elapsed_steps=self.steps_taken)
 
-    def _observation(self, raw: dict) -> Observation:
+    def _observation(self, raw: dict, index: int = 0) -> Observation:
         env = self.unwrapped
-        base = _pose7(env.agent.robot.pose)
-        ee_pose = pose_in_frame(base, _pose7(self._arm.ee_pose))
-        qpos = env.agent.robot.get_qpos()[0, self._fingers].cpu().numpy().astype(np.float64)
+        base = _pose7(env.agent.robot.pose, index)
+        ee_pose = pose_in_frame(base, _pose7(self._arm.ee_pose, index))
+        qpos = env.agent.robot.get_qpos()[index, self._fingers].cpu().numpy().astype(np.float64)
         opening = gripper_opening(qpos, self._finger_lower, self._finger_upper)
-        image = raw["sensor_data"][CAMERA]["rgb"][0].cpu().numpy().astype(np.uint8)
+        image = raw["sensor_data"][CAMERA]["rgb"][index].cpu().numpy().astype(np.uint8)
         extras = {
             "task": self.task.name,
             "episode_id": self.episode_id,
             "seed": self.seed,
             "step": self.steps_taken,
-            "source_pose": pose_in_frame(base, _pose7(self._source.pose)),
-            "target_pose": pose_in_frame(base, _pose7(self._target.pose)),
-            "source_extents": env.episode_model_bbox_sizes[env.source_obj_name].cpu().numpy().astype(np.float64),
-            "target_extents": env.episode_model_bbox_sizes[env.target_obj_name].cpu().numpy().astype(np.float64),
-            "ee_target_pose": raw["agent"]["controller"]["arm"]["target_pose"][0].cpu().numpy().astype(np.float64),
+            "source_pose": pose_in_frame(base, _pose7(self._source.pose, index)),
+            "target_pose": pose_in_frame(base, _pose7(self._target.pose, index)),
+            "source_extents": _row(env.episode_model_bbox_sizes[env.source_obj_name], index),
+            "target_extents": _row(env.episode_model_bbox_sizes[env.target_obj_name], index),
+            "ee_target_pose": raw["agent"]["controller"]["arm"]["target_pose"][index].cpu().numpy().astype(np.float64),
         }
         return Observation(image=image, instruction=self.instruction, ee_pose=ee_pose, gripper_opening=opening,
                            state=bridge_state(ee_pose, opening), extras=extras)
 
 
-def _pose7(pose) -> np.ndarray:
-    """A ManiSkill batched Pose (one env) → (7,) float64 [xyz, quat wxyz]."""
-    return pose.raw_pose[0].detach().cpu().numpy().astype(np.float64)
+def _pose7(pose, index: int = 0) -> np.ndarray:
+    """Sub-env ``index`` of a ManiSkill batched Pose → (7,) float64 [xyz, quat wxyz]."""
+    return pose.raw_pose[index].detach().cpu().numpy().astype(np.float64)
+
+
+def _row(values, index: int) -> np.ndarray:
+    """Sub-env ``index``'s row of a per-env tensor (the CPU backend's single env may store it unbatched)."""
+    array = values.cpu().numpy().astype(np.float64)
+    return array[index] if array.ndim > 1 else array
 
 
 def make_env(task: Task | str, sim_backend: str = "cpu", render_backend: str = "cpu",
-             allow_download: bool = True) -> BridgeEnv:
-    """Builds the ManiSkill3 env for ``task`` (num_envs=1; GPU backends optional, the CPU path is the default)."""
+             allow_download: bool = True, num_envs: int = 1) -> BridgeEnv:
+    """Builds the ManiSkill3 env for ``task`` (GPU backends optional, the CPU path is the default). ``num_envs`` > 1
+    (GPU sim only) builds ManiSkill's batched env, which ``envs.batched.ManiSkillBatchedEnv`` drives."""
     task = get_task(task) if isinstance(task, str) else task
     for name, backend in (("sim_backend", sim_backend), ("render_backend", render_backend)):
         if backend not in BACKENDS:
@@ -165,8 +174,8 @@ def make_env(task: Task | str, sim_backend: str = "cpu", render_backend: str = "
 
     _forget_previous_green_screen()
     with explained_render_failures():
-        maniskill_env = gym.make(task.env_id, obs_mode=OBS_MODE, control_mode=CONTROL_MODE, num_envs=1,
-                                 sim_backend=sim_backend, render_backend=render_backend)
+        maniskill_env = gym.make(task.env_id, obs_mode=OBS_MODE, control_mode=CONTROL_MODE,
+                                 sim_backend=sim_backend, render_backend=render_backend, num_envs=num_envs)
     _own_green_screen(maniskill_env.unwrapped)
     return BridgeEnv(task, maniskill_env, asset_dir, sim_backend, render_backend)
 
