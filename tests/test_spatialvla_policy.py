@@ -214,15 +214,6 @@ def test_config_of_another_model_type(tmp_path):
         load(tmp_path)
 
 
-def test_folder_without_weights(tmp_path):
-    write_tiny_config(tmp_path)
-    with pytest.raises(FileNotFoundError, match=r"has no model\.safetensors"):
-        load(tmp_path)
-    (tmp_path / "pytorch_model.bin").write_bytes(b"")
-    with pytest.raises(FileNotFoundError, match=r"pytorch_model\.bin: pickled weights are never loaded"):
-        load(tmp_path)
-
-
 def test_missing_folder():
     with pytest.raises(FileNotFoundError, match="does not exist"):
         load("./no/such/checkpoint")

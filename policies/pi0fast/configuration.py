@@ -32,19 +32,25 @@ embedding module itself — the parity fixture's logits agree only with it).
 
 from __future__ import annotations
 
-import json
 import logging
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from transformers import GemmaConfig, PaliGemmaConfig, SiglipVisionConfig
 
+from simpler_scale.checkpoints import CheckpointError, read_json_object
+
 logger = logging.getLogger(__name__)
 
 PROMPT_FORMATS = ("openpi", "lerobot")
 NORMALIZATION_MODES = ("IDENTITY", "MEAN_STD", "MIN_MAX", "QUANTILES", "QUANTILE10")
 PALIGEMMA_VOCAB = 257152
-LEROBOT_WEIGHT_PREFIX = "model.paligemma_with_expert.paligemma."
+LEROBOT_WEIGHT_PREFIXES = ("model.paligemma_with_expert.paligemma.", "paligemma_with_expert.paligemma.")
+"""The PaliGemma part of a LeRobot π0-FAST state dict, with and without the ``model.`` root its loader adds."""
+
+
+class Pi0FastConfigError(CheckpointError):
+    """A checkpoint whose config.json is not a π0-FAST (LeRobot) or PaliGemma config, or does not fit its weights."""
 
 
 @dataclass(frozen=True)
@@ -157,16 +163,26 @@ def read_config(folder: Path, weight_shapes: dict[str, tuple[int, ...]]) -> Pi0F
     """Reads ``folder/config.json``; ``weight_shapes`` (transformers PaliGemma key → shape) settle the
     architecture of LeRobot checkpoints."""
     path = folder / "config.json"
-    if not path.is_file():
-        raise FileNotFoundError(f"checkpoint {folder} has no config.json")
-    raw = json.loads(path.read_text())
-    if raw.get("type") == "pi0_fast":
-        return _lerobot_config(folder, raw, weight_shapes)
-    if raw.get("model_type") == "paligemma":
+    raw = check_config_kind(path)
+    try:
+        if raw.get("type") == "pi0_fast":
+            return _lerobot_config(folder, raw, weight_shapes)
         return _paligemma_layout_config(folder, raw)
-    raise ValueError(f"{path} is neither a LeRobot pi0_fast config (\"type\": \"pi0_fast\") nor a PaliGemma config "
-                     f"(\"model_type\": \"paligemma\"); found type={raw.get('type')!r}, "
-                     f"model_type={raw.get('model_type')!r}")
+    except Pi0FastConfigError as error:
+        raise Pi0FastConfigError(f"{path}: {error}") from None
+    except (KeyError, TypeError, ValueError) as error:
+        raise Pi0FastConfigError(f"{path}: unusable π0-FAST config ({type(error).__name__}: {error})") from None
+
+
+def check_config_kind(path: Path) -> dict:
+    """The parsed ``config.json``, if it is a LeRobot pi0_fast or a PaliGemma config (read before any weight)."""
+    raw = read_json_object(path, "a π0-FAST config.json")
+    if raw.get("type") == "pi0_fast" or raw.get("model_type") == "paligemma":
+        return raw
+    hint = "; it is a SpatialVLA checkpoint: use --policy spatialvla" if raw.get("model_type") == "spatialvla" else ""
+    raise Pi0FastConfigError(f"{path} is neither a LeRobot pi0_fast config (\"type\": \"pi0_fast\") nor a PaliGemma "
+                             f"config (\"model_type\": \"paligemma\"); found type={raw.get('type')!r}, "
+                             f"model_type={raw.get('model_type')!r}{hint}")
 
 
 def _lerobot_config(folder: Path, raw: dict, shapes: dict[str, tuple[int, ...]]) -> Pi0FastConfig:
@@ -175,12 +191,12 @@ def _lerobot_config(folder: Path, raw: dict, shapes: dict[str, tuple[int, ...]])
     vocab = _shape(shapes, "lm_head.weight", "model.language_model.embed_tokens.weight")[0]
     features = raw.get("input_features", {})
     if not any(v.get("type") == "VISUAL" for v in features.values()):
-        raise ValueError(f"{folder / 'config.json'} declares no VISUAL input feature")
+        raise Pi0FastConfigError(f"{folder / 'config.json'} declares no VISUAL input feature")
     state = features.get("observation.state", {}).get("shape", [raw.get("max_state_dim", 32)])
     action = raw.get("output_features", {}).get("action", {}).get("shape", [raw.get("max_action_dim", 32)])
     resolution = raw.get("image_resolution", [224, 224])
     if resolution[0] != resolution[1]:
-        raise ValueError(f"only square image resolutions are supported, config asks for {resolution}")
+        raise Pi0FastConfigError(f"only square image resolutions are supported, config asks for {resolution}")
     return Pi0FastConfig(
         paligemma=paligemma_config(text, vision, vocab), layout="lerobot", prompt_format="lerobot",
         relaxed_decoding=True, validate_action_prefix=bool(raw.get("validate_action_token_prefix", True)),
@@ -210,7 +226,7 @@ def _shape(shapes: dict[str, tuple[int, ...]], *keys: str) -> tuple[int, ...]:
     for key in keys:
         if key in shapes:
             return shapes[key]
-    raise ValueError(f"the checkpoint has none of the weights {', '.join(keys)}")
+    raise Pi0FastConfigError(f"the checkpoint has none of the weights {', '.join(keys)}")
 
 
 def _count_layers(shapes: dict[str, tuple[int, ...]], prefix: str) -> int:
@@ -254,5 +270,5 @@ def _match(kind: str, named: str, variants: dict, found: tuple[int, ...], legend
                            kind, named, name, found, name)
             return architecture
     known = "; ".join(f"{name} {a.signature()}" for name, a in variants.items())
-    raise ValueError(f"the checkpoint's {kind} weights have sizes {found} {legend}, which match no known variant "
+    raise Pi0FastConfigError(f"the checkpoint's {kind} weights have sizes {found} {legend}, which match no known variant "
                      f"({known}); head counts cannot be read from weights, so the architecture is unknown")

@@ -13,7 +13,6 @@ used; plain PaliGemma checkpoints often store only ``embed_tokens``.
 
 from __future__ import annotations
 
-import json
 import logging
 from pathlib import Path
 
@@ -23,14 +22,15 @@ from torch import nn
 from transformers import DynamicCache, PaliGemmaForConditionalGeneration
 from transformers.initialization import no_init_weights
 
-from policies.pi0fast.configuration import LEROBOT_WEIGHT_PREFIX, Pi0FastConfig
+from policies.pi0fast.configuration import LEROBOT_WEIGHT_PREFIXES, Pi0FastConfig
+from simpler_scale.checkpoints import CheckpointError, check_safetensors, weight_files
 
 logger = logging.getLogger(__name__)
 
 EMBED_KEY = "model.language_model.embed_tokens.weight"
 HEAD_KEY = "lm_head.weight"
 KEY_MAPS = {
-    "lerobot": ((LEROBOT_WEIGHT_PREFIX, ""),),
+    "lerobot": tuple((prefix, "") for prefix in LEROBOT_WEIGHT_PREFIXES),
     "paligemma": (  # transformers 4.x names first, then the 5.x names, which are the module's own
         ("language_model.model.", "model.language_model."),
         ("language_model.lm_head.", "lm_head."),
@@ -41,9 +41,12 @@ KEY_MAPS = {
     ),
 }
 """Checkpoint key prefix → module key prefix, tried in order; a key no rule matches is unexpected."""
+FLOAT32_PARAMETERS = ("vision_tower", "multi_modal_projector", "input_layernorm", "post_attention_layernorm",
+                      "model.norm")
+"""Parameter-name parts LeRobot 0.6 keeps in float32 under ``"dtype": "bfloat16"`` (substring match, as it does)."""
 
 
-class WeightLoadError(ValueError):
+class WeightLoadError(CheckpointError):
     """The checkpoint's tensors do not fit the model."""
 
 
@@ -72,17 +75,20 @@ class Pi0FastModel(nn.Module):
         return [layer.self_attn for layer in self.vision_tower.vision_model.encoder.layers]
 
     def set_dtype(self, dtype: torch.dtype) -> None:
-        """Casts the model; in half precision the vision tower stays float32, as LeRobot keeps it."""
+        """Casts the model; in half precision the parameters LeRobot 0.6's ``to_bfloat16_for_selected_params`` keeps
+        in float32 stay float32 (the vision tower, the projector and the RMSNorm weights)."""
         self.to(dtype)
         if dtype != torch.float32:
-            self.vision_tower.float()
+            for name, parameter in self.paligemma.named_parameters():
+                if any(selector in name for selector in FLOAT32_PARAMETERS):
+                    parameter.data = parameter.data.float()
 
     @torch.no_grad()
     def embed_image(self, pixels: torch.Tensor) -> torch.Tensor:
         """(1, 3, H, W) pixels in [-1, 1] → (1, image tokens, width) projected features."""
         features = self.vision_tower(pixel_values=pixels.float()).last_hidden_state
         projector = self.paligemma.model.multi_modal_projector
-        return projector(features.to(projector.linear.weight.dtype))
+        return projector(features.to(projector.linear.weight.dtype)).to(self.language_model.embed_tokens.weight.dtype)
 
     @torch.no_grad()
     def embed_text(self, ids: torch.Tensor) -> torch.Tensor:
@@ -115,13 +121,8 @@ class Pi0FastModel(nn.Module):
 
 def checkpoint_tensors(folder: Path) -> dict[str, tuple[Path, str, tuple[int, ...]]]:
     """Module key → (file, checkpoint key, shape) for every tensor of the checkpoint, read from the headers only."""
-    files = _weight_files(folder)
-    entries: dict[str, tuple[Path, list[int]]] = {}
-    for file in files:
-        with safe_open(file, "pt") as handle:
-            for key in handle.keys():  # noqa: SIM118 (safe_open is not a dict)
-                entries[key] = (file, handle.get_slice(key).get_shape())
-    layout = "lerobot" if any(k.startswith(LEROBOT_WEIGHT_PREFIX) for k in entries) else "paligemma"
+    entries = {key: (file, shape) for file in weight_files(folder) for key, shape in check_safetensors(file).items()}
+    layout = "lerobot" if any(k.startswith(LEROBOT_WEIGHT_PREFIXES) for k in entries) else "paligemma"
     mapped: dict[str, tuple[Path, str, tuple[int, ...]]] = {}
     unmapped = []
     for key, (file, shape) in entries.items():
@@ -165,22 +166,6 @@ def load_weights(model: Pi0FastModel, tensors: dict[str, tuple[Path, str, tuple[
                     state[target] = handle.get_tensor(key).to(dtype)
     model.paligemma.load_state_dict(state, strict=False, assign=True)
     model.paligemma.lm_head.weight = model.language_model.embed_tokens.weight
-
-
-def _weight_files(folder: Path) -> list[Path]:
-    index = folder / "model.safetensors.index.json"
-    if index.is_file():
-        names = sorted(set(json.loads(index.read_text())["weight_map"].values()))
-        files = [folder / name for name in names]
-    elif (folder / "model.safetensors").is_file():
-        files = [folder / "model.safetensors"]
-    else:
-        raise FileNotFoundError(f"no weights in {folder}: expected model.safetensors or model.safetensors.index.json "
-                                f"(only safetensors are loaded)")
-    absent = [str(f) for f in files if not f.is_file()]
-    if absent:
-        raise FileNotFoundError(f"weight shard(s) listed in {index} are missing: {', '.join(absent)}")
-    return files
 
 
 def _map_key(key: str, rules: tuple[tuple[str, str], ...]) -> str | None:

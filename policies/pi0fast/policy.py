@@ -27,11 +27,12 @@ import torch
 from torch import nn
 
 from policies.bridge_io import to_env_action
-from policies.pi0fast.configuration import Pi0FastConfig, read_config
+from policies.pi0fast.configuration import Pi0FastConfig, check_config_kind, read_config
 from policies.pi0fast.fast_tokenizer import FASTTokenizer
 from policies.pi0fast.modeling import Pi0FastModel, checkpoint_tensors, load_weights
 from policies.pi0fast.processing import (
     ACTION_KEY,
+    PIPELINE_FILES,
     STATE_KEY,
     Normalizer,
     TextTokenizer,
@@ -40,7 +41,14 @@ from policies.pi0fast.processing import (
     prompt_text,
 )
 from simpler_scale.attention import AttentionTemperature
-from simpler_scale.checkpoints import resolve_checkpoint, resolve_dtype
+from simpler_scale.checkpoints import (
+    TOKENIZER_FILES,
+    CheckpointError,
+    read_json_object,
+    resolve_checkpoint,
+    resolve_dtype,
+    weight_names,
+)
 from simpler_scale.methods import Chooser, DecodingMethod, Greedy, StepTrace
 from simpler_scale.types import Observation
 from simpler_scale.vocab import VocabSlice
@@ -214,7 +222,7 @@ def load(checkpoint: str | None = DEFAULT_CHECKPOINT, device: str = "cpu", dtype
         from policies.pi0fast.tiny import tiny_policy
 
         return tiny_policy(device=device, dtype=dtype, execute_steps=execute_steps, **settings)
-    folder = resolve_checkpoint(checkpoint)
+    folder = resolve_checkpoint(checkpoint, _validate_metadata)
     tensors = checkpoint_tensors(folder)
     config = read_config(folder, {key: shape for key, (_, _, shape) in tensors.items()})
     config = config.with_overrides(**settings) if settings else config
@@ -224,24 +232,39 @@ def load(checkpoint: str | None = DEFAULT_CHECKPOINT, device: str = "cpu", dtype
     load_weights(model, tensors, config.layout, target, torch_dtype)
     model.set_dtype(torch_dtype)
     model.to(target)
-    normalizer = Normalizer.from_lerobot(folder)
-    if normalizer is None:
-        if any(mode != "IDENTITY" for mode in config.normalization.values()):
-            raise FileNotFoundError(f"{folder} asks for {config.normalization} normalisation but has no LeRobot "
-                                    f"policy_preprocessor.json / policy_postprocessor.json with the statistics")
-        logger.warning("π0-FAST: %s has no normalisation statistics; states and actions are used as they are", folder)
-        normalizer = Normalizer.identity()
+    normalizer = Normalizer.from_lerobot(folder) or Normalizer.identity()
+    if not normalizer.has_action_statistics:
+        logger.warning("π0-FAST: %s has no action statistics; its actions are executed un-normalised as the model "
+                       "outputs them (a Bridge policy needs the statistics it was trained with)", folder)
     return Pi0FastPolicy(model, config, TextTokenizer.from_folder(_companion(folder, config.text_tokenizer)),
-                         FASTTokenizer.from_pretrained(_companion(folder, config.action_tokenizer)), normalizer,
+                         _fast_tokenizer(_companion(folder, config.action_tokenizer)), normalizer,
                          checkpoint=str(checkpoint), execute_steps=execute_steps)
 
 
+def _validate_metadata(folder: Path) -> None:
+    """What can be checked before a Hub id's weights (and normaliser statistics) are downloaded: the config's kind,
+    the safetensors index and the processor pipelines' JSON."""
+    check_config_kind(folder / "config.json")
+    weight_names(folder)
+    for pipeline in PIPELINE_FILES:
+        if (folder / pipeline).is_file():
+            read_json_object(folder / pipeline, "a LeRobot processor pipeline")
+
+
+def _fast_tokenizer(folder: Path) -> FASTTokenizer:
+    try:
+        return FASTTokenizer.from_pretrained(folder)
+    except (OSError, ValueError) as error:
+        raise CheckpointError(f"the FAST action tokenizer in {folder} cannot be loaded: {error}") from None
+
+
 def _companion(folder: Path, name: str) -> Path:
-    """A tokenizer named in the config: a folder inside the checkpoint (or any local path), else a hub id."""
+    """A tokenizer named in the config: a folder inside the checkpoint (or any local path), else a hub id of which
+    only the tokenizer files are fetched."""
     for candidate in (folder / name, Path(name).expanduser()):
         if candidate.is_dir():
             return candidate
-    return resolve_checkpoint(name)
+    return resolve_checkpoint(name, metadata=TOKENIZER_FILES, weights=())
 
 
 def _find(ids: list[int], pattern: list[int]) -> int | None:

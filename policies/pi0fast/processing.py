@@ -18,12 +18,20 @@ from safetensors.torch import load_file
 from tokenizers import Tokenizer
 
 from policies.pi0fast.configuration import NORMALIZATION_MODES
+from simpler_scale.checkpoints import (
+    CheckpointError,
+    CheckpointFileError,
+    check_safetensors,
+    read_json_object,
+    require_file,
+)
 
 logger = logging.getLogger(__name__)
 
 STATE_KEY = "observation.state"
 ACTION_KEY = "action"
 FEATURE_TYPES = {STATE_KEY: "STATE", ACTION_KEY: "ACTION"}
+PIPELINE_FILES = ("policy_preprocessor.json", "policy_postprocessor.json")
 STATE_BINS = 256
 ACTION_PREFIX = "Action: "
 ACTION_END = "|"
@@ -79,10 +87,15 @@ class TextTokenizer:
 
     @classmethod
     def from_folder(cls, folder: Path) -> TextTokenizer:
-        path = folder / "tokenizer.json"
-        if not path.is_file():
-            raise FileNotFoundError(f"no text tokenizer in {folder}: tokenizer.json is missing")
-        return cls(Tokenizer.from_file(str(path)))
+        path = require_file(folder / "tokenizer.json", "the PaliGemma text tokenizer (tokenizer.json)")
+        try:
+            tokenizer = Tokenizer.from_file(str(path))
+        except Exception as error:  # the tokenizers library raises a bare Exception for unreadable files
+            raise CheckpointFileError(f"{path} is not a readable tokenizers file ({error})") from None
+        try:
+            return cls(tokenizer)
+        except ValueError as error:
+            raise CheckpointFileError(f"{path}: {error}") from None
 
     def encode(self, text: str) -> list[int]:
         return self.tokenizer.encode(text, add_special_tokens=False).ids
@@ -127,20 +140,37 @@ class Normalizer:
     @classmethod
     def from_lerobot(cls, folder: Path) -> Normalizer | None:
         """The normaliser of ``policy_preprocessor.json`` (state) and ``policy_postprocessor.json`` (action), or
-        None when the folder has neither."""
-        steps = [_processor_step(folder / "policy_preprocessor.json", "normalizer_processor"),
-                 _processor_step(folder / "policy_postprocessor.json", "unnormalizer_processor")]
+        None when the folder has neither.
+
+        As in LeRobot, only the features a step lists in its ``features`` are normalised; the others pass through
+        unchanged (``lerobot/pi0fast-base`` ships ``"features": {}`` and no statistics file)."""
+        sides = [(folder / PIPELINE_FILES[0], "normalizer_processor", STATE_KEY),
+                 (folder / PIPELINE_FILES[1], "unnormalizer_processor", ACTION_KEY)]
+        steps = [_processor_step(path, name) for path, name, _ in sides]
         if all(step is None for step in steps):
             return None
-        if any(step is None for step in steps):
-            raise FileNotFoundError(f"{folder} has only one of policy_preprocessor.json (with a normalizer_processor) "
-                                    f"and policy_postprocessor.json (with an unnormalizer_processor); both are needed")
-        (pre, pre_stats), (post, post_stats) = ((step, _load_stats(folder, step)) for step in steps)
-        if pre["config"].get("norm_map") != post["config"].get("norm_map"):
-            raise ValueError(f"the pre- and post-processor of {folder} disagree on the normalisation: "
-                             f"{pre['config'].get('norm_map')} vs {post['config'].get('norm_map')}")
-        stats = {STATE_KEY: pre_stats.get(STATE_KEY, {}), ACTION_KEY: post_stats.get(ACTION_KEY, {})}
-        return cls(dict(pre["config"].get("norm_map", {})), stats, float(pre["config"].get("eps", 1e-8)))
+        norm_maps = {str(path.name): step["config"].get("norm_map") for (path, _, _), step in zip(sides, steps,
+                                                                                                  strict=True) if step}
+        if len(norm_maps) == 2 and len({json.dumps(m, sort_keys=True) for m in norm_maps.values()}) > 1:
+            raise CheckpointError(f"the pre- and post-processor of {folder} disagree on the normalisation: "
+                                  f"{' vs '.join(map(str, norm_maps.values()))}")
+        modes, stats, eps = {}, {}, 1e-8
+        for (path, _, key), step in zip(sides, steps, strict=True):
+            if step is None or key not in step["config"].get("features", {key: None}):
+                continue
+            kind = FEATURE_TYPES[key]
+            modes[kind] = (step["config"].get("norm_map") or {}).get(kind, "IDENTITY")
+            if modes[kind] != "IDENTITY":
+                stats[key] = _load_stats(folder, path, step).get(key, {})
+            eps = float(step["config"].get("eps", eps))
+        try:
+            return cls(modes, stats, eps)
+        except ValueError as error:
+            raise CheckpointError(f"{folder}: {error}") from None
+
+    @property
+    def has_action_statistics(self) -> bool:
+        return self.modes.get(FEATURE_TYPES[ACTION_KEY], "IDENTITY") != "IDENTITY"
 
     def normalize(self, key: str, values: torch.Tensor) -> torch.Tensor:
         return self._apply(key, values, inverse=False)
@@ -167,16 +197,24 @@ class Normalizer:
 def _processor_step(path: Path, registry_name: str) -> dict | None:
     if not path.is_file():
         return None
-    steps = json.loads(path.read_text()).get("steps", [])
-    return next((s for s in steps if s.get("registry_name") == registry_name), None)
+    steps = read_json_object(path, "a LeRobot processor pipeline").get("steps", [])
+    if not isinstance(steps, list) or not all(isinstance(step, dict) for step in steps):
+        raise CheckpointFileError(f"{path}: 'steps' must be a list of processor step objects")
+    step = next((s for s in steps if s.get("registry_name") == registry_name), None)
+    if step is not None and not isinstance(step.get("config", {}), dict):
+        raise CheckpointFileError(f"{path}: the {registry_name} step's 'config' must be an object")
+    return None if step is None else {**step, "config": step.get("config", {})}
 
 
-def _load_stats(folder: Path, step: dict) -> dict[str, dict[str, torch.Tensor]]:
+def _load_stats(folder: Path, pipeline: Path, step: dict) -> dict[str, dict[str, torch.Tensor]]:
     name = step.get("state_file")
-    if not name or not (folder / name).is_file():
-        raise FileNotFoundError(f"the {step['registry_name']} statistics file {name!r} is missing from {folder}")
+    if not name:
+        raise CheckpointFileError(f"{pipeline}: the {step['registry_name']} step normalises features but names no "
+                                  f"statistics file ('state_file')")
+    path = require_file(folder / name, f"the {step['registry_name']} statistics named in {pipeline.name}")
+    check_safetensors(path)
     stats: dict[str, dict[str, torch.Tensor]] = {}
-    for flat, tensor in load_file(str(folder / name)).items():
+    for flat, tensor in load_file(str(path)).items():
         key, stat = flat.rsplit(".", 1)
         stats.setdefault(key, {})[stat] = tensor.float()
     return stats

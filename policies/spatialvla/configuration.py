@@ -6,12 +6,13 @@ run); the file itself is plain JSON whose sub-configs are ordinary transformers 
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from transformers import Gemma2Config, SiglipVisionConfig, ZoeDepthConfig
+
+from simpler_scale.checkpoints import CheckpointError, read_json_object
 
 MODEL_TYPE = "spatialvla"
 
@@ -25,7 +26,7 @@ TEXT_ATTENTION = "eager"
 DEPTH_ATTENTION = "eager"  # as the references ran it (propagates to the BEiT backbone)
 
 
-class SpatialVLAConfigError(ValueError):
+class SpatialVLAConfigError(CheckpointError):
     """A config.json that is not a SpatialVLA config or lacks what the port needs."""
 
 
@@ -57,9 +58,10 @@ class SpatialVLAConfig:
     def from_dict(cls, raw: dict[str, Any]) -> SpatialVLAConfig:
         model_type = raw.get("model_type")
         if model_type != MODEL_TYPE:
+            hint = "; it is a π0-FAST (LeRobot) checkpoint: use --policy pi0fast" if raw.get("type") == "pi0_fast" else ""
             raise SpatialVLAConfigError(
                 f"config.json has model_type {model_type!r}; this loader reads SpatialVLA checkpoints "
-                f"(model_type {MODEL_TYPE!r})"
+                f"(model_type {MODEL_TYPE!r}){hint}"
             )
         missing = [key for key in ("text_config", "vision_config", "image_token_index", "action_token_begin_idx")
                    if key not in raw]
@@ -117,7 +119,10 @@ class SpatialVLAConfig:
 
 def read_config(folder: Path) -> SpatialVLAConfig:
     path = Path(folder) / "config.json"
-    if not path.is_file():
-        raise FileNotFoundError(f"{folder} has no config.json; pass a SpatialVLA checkpoint folder")
-    with path.open() as file:
-        return SpatialVLAConfig.from_dict(json.load(file))
+    raw = read_json_object(path, "a SpatialVLA config.json")
+    try:
+        return SpatialVLAConfig.from_dict(raw)
+    except SpatialVLAConfigError as error:
+        raise SpatialVLAConfigError(f"{path}: {error}") from None
+    except (TypeError, ValueError) as error:  # a sub-config transformers refuses
+        raise SpatialVLAConfigError(f"{path}: unusable SpatialVLA config ({error})") from None

@@ -17,7 +17,6 @@ Facts of the original implementation this reproduces (SpatialVLA/SpatialVLA ``mo
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -30,13 +29,12 @@ from transformers import DynamicCache, Gemma2ForCausalLM, SiglipVisionModel, Zoe
 from transformers.initialization import no_init_weights
 
 from policies.spatialvla.configuration import SpatialVLAConfig
+from simpler_scale.checkpoints import CheckpointError, weight_files
 
 ZOE_INPUT_SIZE = 384  # the original resizes the padded image to 384×384 for ZoeDepth
 ZOE_PAD = 31  # reflect padding on each side before that resize: int(sqrt(224 / 2) * 3)
 SIGLIP_MEAN = SIGLIP_STD = ZOE_MEAN = ZOE_STD = 0.5
 
-WEIGHTS_FILE = "model.safetensors"
-WEIGHTS_INDEX = "model.safetensors.index.json"
 SPATIAL_EMBEDDINGS = "spatial_embed_tokens.weight"
 KEY_MAP = (
     # (checkpoint prefix, our prefix); every checkpoint key must match exactly one row.
@@ -48,7 +46,7 @@ KEY_MAP = (
 )
 
 
-class CheckpointMismatchError(ValueError):
+class CheckpointMismatchError(CheckpointError):
     """The checkpoint's tensors do not fit the model its config describes."""
 
 
@@ -204,22 +202,6 @@ def build_model(config: SpatialVLAConfig, device: torch.device | str, dtype: tor
     with default_dtype(dtype), torch.device(device), no_init_weights():
         model = SpatialVLAModel(config)
     return model.eval().requires_grad_(False)
-
-
-def weight_files(folder: Path) -> list[Path]:
-    """The safetensors file(s) of a checkpoint folder: one file or a sharded index. Pickles are never read."""
-    folder = Path(folder)
-    if (folder / WEIGHTS_INDEX).is_file():
-        shards = sorted(set(json.loads((folder / WEIGHTS_INDEX).read_text())["weight_map"].values()))
-        absent = [name for name in shards if not (folder / name).is_file()]
-        if absent:
-            raise FileNotFoundError(f"{folder} lists shards it does not contain: {', '.join(absent)}")
-        return [folder / name for name in shards]
-    if (folder / WEIGHTS_FILE).is_file():
-        return [folder / WEIGHTS_FILE]
-    pickles = sorted(p.name for p in folder.glob("*") if p.suffix in (".bin", ".pt", ".pth", ".ckpt"))
-    hint = f" (found {', '.join(pickles)}: pickled weights are never loaded; convert them to safetensors)" if pickles else ""
-    raise FileNotFoundError(f"{folder} has no {WEIGHTS_FILE} or {WEIGHTS_INDEX}{hint}")
 
 
 def our_name(checkpoint_name: str) -> str | None:

@@ -17,7 +17,7 @@ from torch import nn
 
 from policies.bridge_io import to_env_action
 from policies.spatialvla.configuration import SpatialVLAConfig, read_config
-from policies.spatialvla.modeling import SpatialVLAModel, build_model, load_weights, weight_files
+from policies.spatialvla.modeling import SpatialVLAModel, build_model, load_weights
 from policies.spatialvla.processing import (
     ACTION_TOKEN,
     DEFAULT_UNNORM_KEY,
@@ -25,7 +25,7 @@ from policies.spatialvla.processing import (
     SpatialVLAProcessor,
 )
 from simpler_scale.attention import AttentionTemperature
-from simpler_scale.checkpoints import resolve_checkpoint, resolve_dtype
+from simpler_scale.checkpoints import resolve_checkpoint, resolve_dtype, weight_files, weight_names
 from simpler_scale.ensemble import ActionEnsembler
 from simpler_scale.methods import Chooser, DecodingMethod, StepTrace, build_method
 from simpler_scale.types import Observation
@@ -132,9 +132,14 @@ def load(checkpoint: str | Path = DEFAULT_CHECKPOINT, device: str | torch.device
         from policies.spatialvla.tiny import build_tiny_policy
 
         return build_tiny_policy(device=device, dtype=resolve_dtype(dtype), unnorm_key=unnorm_key)
-    folder = resolve_checkpoint(checkpoint)
+    def validate_metadata(folder: Path) -> None:  # before a Hub id's weights are downloaded
+        config = read_config(folder)
+        weight_names(folder)
+        SpatialVLAProcessor.from_folder(folder, bos_token_id=config.bos_token_id, unnorm_key=unnorm_key)
+
+    folder = resolve_checkpoint(checkpoint, validate_metadata)
     config = read_config(folder)
-    weight_files(folder)  # a folder without weights fails here, before anything is built
+    weight_files(folder)  # a folder without complete safetensors weights fails here, before anything is built
     processor = SpatialVLAProcessor.from_folder(folder, bos_token_id=config.bos_token_id, unnorm_key=unnorm_key)
     # None → the dtype the checkpoint was saved in (bfloat16 for the official ones, as SIMPLER runs them)
     model = build_model(config, device, resolve_dtype(dtype, config.stored_dtype or "float32"))

@@ -9,7 +9,6 @@ The prompt is 256 ``<image>`` tokens + ``<bos>`` + instruction + ``\\n``, tokeni
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -20,6 +19,7 @@ import torch
 from scipy.stats import norm
 from tokenizers import Tokenizer
 
+from simpler_scale.checkpoints import CheckpointError, read_json_object, require_file
 from simpler_scale.vocab import VocabSlice
 
 IMAGE_TOKEN = "<image>"
@@ -40,6 +40,11 @@ BIN_RANGES = {
     "pitch_bins": (-1.0, 1.0),
     "yaw_bins": (-1.0, 1.0),
 }
+
+
+class SpatialVLAProcessorError(CheckpointError):
+    """The processor files of a checkpoint (tokenizer, processor configs, statistics) do not fit, or the
+    ``unnorm_key`` names no statistics in them."""
 
 
 def gaussian_bin_edges(axis: str, num_bins: int, mu: float, sigma: float) -> np.ndarray:
@@ -174,11 +179,11 @@ class SpatialVLAProcessor:
         unnorm_key: str = DEFAULT_UNNORM_KEY,
     ):
         if unnorm_key not in statistics:
-            raise ValueError(f"unknown unnorm key {unnorm_key!r}; this checkpoint has statistics for: "
+            raise SpatialVLAProcessorError(f"unknown unnorm key {unnorm_key!r}; this checkpoint has statistics for: "
                              f"{', '.join(sorted(statistics))}")
         camera_key = unnorm_key if unnorm_key in cameras else DEFAULT_INTRINSICS_KEY
         if camera_key not in cameras:
-            raise ValueError(f"no camera intrinsics for {unnorm_key!r} and no {DEFAULT_INTRINSICS_KEY!r} entry; "
+            raise SpatialVLAProcessorError(f"no camera intrinsics for {unnorm_key!r} and no {DEFAULT_INTRINSICS_KEY!r} entry; "
                              f"available: {', '.join(sorted(cameras))}")
         self.tokenizer = tokenizer
         self.action_tokenizer = action_tokenizer
@@ -196,16 +201,27 @@ class SpatialVLAProcessor:
     def from_folder(cls, folder: Path, *, bos_token_id: int, unnorm_key: str = DEFAULT_UNNORM_KEY
                     ) -> SpatialVLAProcessor:
         folder = Path(folder)
-        for name in ("tokenizer.json", "processor_config.json", "preprocessor_config.json"):
-            if not (folder / name).is_file():
-                raise FileNotFoundError(f"{folder} has no {name}; a SpatialVLA checkpoint folder needs it")
-        tokenizer = Tokenizer.from_file(str(folder / "tokenizer.json"))
-        processor = json.loads((folder / "processor_config.json").read_text())
-        image = json.loads((folder / "preprocessor_config.json").read_text())
-        missing = [key for key in ("action_config", "bin_policy", "statistics", "intrinsic_config") if not processor.get(key)]
-        if missing:
-            raise ValueError(f"{folder / 'processor_config.json'} lacks {', '.join(missing)}")
-        return cls.from_parts(tokenizer, processor, image, bos_token_id=bos_token_id, unnorm_key=unnorm_key)
+        processor_path, image_path = folder / "processor_config.json", folder / "preprocessor_config.json"
+        processor = read_json_object(processor_path, "SpatialVLA's processor_config.json (action bins, statistics)")
+        image = read_json_object(image_path, "SpatialVLA's preprocessor_config.json (image size)")
+        missing = [key for key in ("action_config", "bin_policy", "statistics", "intrinsic_config",
+                                   "action_chunk_size") if not processor.get(key)]
+        missing_image = [key for key in ("size", "image_seq_length", "rescale_factor") if key not in image]
+        for path, absent in ((processor_path, missing), (image_path, missing_image)):
+            if absent:
+                raise SpatialVLAProcessorError(f"{path} lacks {', '.join(absent)}")
+        tokenizer_path = require_file(folder / "tokenizer.json", "the SpatialVLA tokenizer.json")
+        try:
+            tokenizer = Tokenizer.from_file(str(tokenizer_path))
+        except Exception as error:  # the tokenizers library raises a bare Exception for unreadable files
+            raise SpatialVLAProcessorError(f"{tokenizer_path} is not a readable tokenizers file ({error})") from None
+        try:
+            return cls.from_parts(tokenizer, processor, image, bos_token_id=bos_token_id, unnorm_key=unnorm_key)
+        except SpatialVLAProcessorError as error:
+            raise SpatialVLAProcessorError(f"{processor_path}: {error}") from None
+        except (KeyError, TypeError, ValueError) as error:
+            raise SpatialVLAProcessorError(f"{processor_path} or {image_path} does not have the layout SpatialVLA's "
+                                           f"processor writes ({type(error).__name__}: {error})") from None
 
     @classmethod
     def from_parts(cls, tokenizer: Tokenizer, processor: dict[str, Any], image: dict[str, Any], *,
@@ -213,10 +229,10 @@ class SpatialVLAProcessor:
         """From the parsed processor_config.json / preprocessor_config.json contents (the tiny model builds these)."""
         begin = tokenizer.token_to_id(ACTION_TOKEN.format(0))
         if begin is None or tokenizer.token_to_id(IMAGE_TOKEN) is None:
-            raise ValueError(f"the tokenizer lacks {IMAGE_TOKEN} or {ACTION_TOKEN.format(0)}")
+            raise SpatialVLAProcessorError(f"the tokenizer lacks {IMAGE_TOKEN} or {ACTION_TOKEN.format(0)}")
         size = image["size"]
         if size["height"] != size["width"]:
-            raise ValueError(f"SpatialVLA expects a square input image, preprocessor size is {size}")
+            raise SpatialVLAProcessorError(f"SpatialVLA expects a square input image, preprocessor size is {size}")
         return cls(
             tokenizer,
             ActionTokenizer(begin, processor["action_config"], processor["bin_policy"]),
