@@ -6,9 +6,10 @@ interface (outside checks read them): ``camera/image``, ``camera/attention``, ``
 ``uncertainty/step``, ``uncertainty/ema``, ``uncertainty/delta``, ``gamma``, ``tau/<k>``, ``action/<component>``,
 ``success``, ``instruction``; plus ``episode/setup`` and ``episode/outcome`` (Markdown text).
 
-The file is written as ``<name>.rrd.partial`` and renamed to ``<name>.rrd`` by :meth:`EpisodeRecorder.finish`, after
-Rerun has flushed and closed it with its footer: an ``.rrd`` in the run folder is always a complete episode, and a
-crash mid-episode leaves a readable ``.partial`` prefix instead.
+The file is written as ``<name>.rrd.partial`` and renamed to ``<name>.rrd`` only by :meth:`EpisodeRecorder.finish`,
+after Rerun has flushed and closed it with its footer: an ``.rrd`` in the run folder is always a complete episode. An
+episode that fails or is interrupted (an exception inside the ``with`` block) leaves a readable ``.partial`` file,
+which a resumed run overwrites when it plays the episode again.
 """
 
 from __future__ import annotations
@@ -283,6 +284,13 @@ class EpisodeRecorder:
         final name, which it returns. Raises if a step could not be recorded (the file then stays ``.partial``)."""
         if self.finished:
             return self.path
+        self._close(outcome)
+        self._raise_worker_error()
+        if self._partial is not None and self.path is not None:
+            os.replace(self._partial, self.path)
+        return self.path
+
+    def _close(self, outcome: Mapping[str, Any]) -> None:
         started = time.perf_counter()
         self.finished = True
         self._pending.put(None)
@@ -295,18 +303,15 @@ class EpisodeRecorder:
             log.warning("flushing the live stream failed (%s); the file is unaffected", error)
         self._stream.disconnect()
         self.seconds += time.perf_counter() - started
-        self._raise_worker_error()
-        if self._partial is not None and self.path is not None:
-            os.replace(self._partial, self.path)
-        return self.path
 
     def __enter__(self) -> EpisodeRecorder:
         return self
 
     def __exit__(self, exc_type, exc, traceback) -> None:
+        """Leaving without :meth:`finish` (an exception, Ctrl-C, SIGTERM) closes the stream but keeps the file's
+        ``.partial`` name: only a finished episode's recording is an ``.rrd``; a resumed run records it again."""
         if not self.finished:
-            self.finish({"status": "interrupted", "error": repr(exc) if exc is not None else "not finished"})
-
+            self._close({"status": "interrupted", "error": repr(exc) if exc is not None else "not finished"})
 
 def read_entities(path: Path | str) -> dict[str, list[dict[str, Any]]]:
     """Reads a recording back with Rerun's own reader: entity path (no leading /) → its rows as {column: value},

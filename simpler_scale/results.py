@@ -29,6 +29,8 @@ from typing import Any
 
 import numpy as np
 import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
 
 log = logging.getLogger(__name__)
 
@@ -37,11 +39,19 @@ PARQUET_FILE = "episodes.parquet"
 SUMMARY_MARKDOWN = "summary.md"
 SUMMARY_CSV = "summary.csv"
 
-ROW_COLUMNS = (
-    "policy", "checkpoint", "method", "config_hash", "task", "episode_id", "seed", "success", "first_success_step",
-    "any_grasped", "any_consecutive_grasp", "steps", "u_mean", "u_max", "gamma_mean", "decode_failures",
-    "sim_seconds", "policy_seconds", "record_seconds", "asset_source", "finished_at",
-)
+COLUMN_TYPES: dict[str, pa.DataType] = {
+    "policy": pa.string(), "checkpoint": pa.string(), "method": pa.string(), "config_hash": pa.string(),
+    "task": pa.string(), "episode_id": pa.int64(), "seed": pa.int64(), "success": pa.bool_(),
+    "first_success_step": pa.int64(), "any_grasped": pa.bool_(), "any_consecutive_grasp": pa.bool_(),
+    "steps": pa.int64(), "model_calls": pa.int64(), "u_mean": pa.float64(), "u_max": pa.float64(),
+    "gamma_mean": pa.float64(), "decode_failures": pa.int64(), "sim_seconds": pa.float64(),
+    "policy_seconds": pa.float64(), "record_seconds": pa.float64(), "asset_source": pa.string(),
+    "finished_at": pa.string(),
+}
+"""The declared Parquet type of every row column, whatever the data: every column is nullable, so a run without a
+success (``first_success_step`` all null) or without uncertainties (the scripted expert) has the same schema as any
+other, and ``pd.read_parquet([run_a, run_b])`` reads runs of different policies together."""
+ROW_COLUMNS = tuple(COLUMN_TYPES)
 GROUP_COLUMNS = ("policy", "checkpoint", "method")
 EPISODE_KEY = ("task", "episode_id", "seed")
 TASK_ORDER = ("spoon", "carrot", "cube", "eggplant")  # the paper's column order
@@ -87,13 +97,22 @@ def _write_atomically(path: Path, write: Callable[[Path], None]) -> None:
         temp_path.unlink(missing_ok=True)
 
 
+class DuplicateEpisodeError(ValueError):
+    """A row for a (task, episode_id, seed) the store already holds: each episode is recorded exactly once."""
+
+
 class ResultsStore:
-    """The episode table of one run folder (see the module docstring for the crash-safety contract)."""
+    """The episode table of one run folder (see the module docstring for the crash-safety contract).
+
+    It refuses a second row for an episode (task, episode_id, seed) it holds for the same policy, checkpoint and
+    method (a run folder holds one of those; a hand-made table may hold several). The keys are read once and then
+    kept up to date by ``append``: the run folder has exactly one writer (its lock), and that writer is this store."""
 
     def __init__(self, run_dir: Path | str):
         self.run_dir = Path(run_dir)
         self.path = self.run_dir / EPISODES_FILE
         self.torn_lines = 0  # lines skipped by the latest read
+        self._held: set[tuple] | None = None  # group + episode key of every row
 
     def append(self, row: Mapping[str, Any]) -> None:
         """Appends one finished episode. Every ``ROW_COLUMNS`` name is required (None where not applicable);
@@ -104,6 +123,14 @@ class ResultsStore:
             raise ValueError(f"episode row lacks {', '.join(missing)}; required columns: {', '.join(ROW_COLUMNS)}")
         if not isinstance(row["success"], bool | np.bool_):
             raise ValueError(f"episode row 'success' must be a bool, got {row['success']!r}")
+        key = _row_key(row)
+        if self._held is None:
+            self._held = {_row_key(r) for r in self.rows()}
+        if key in self._held:
+            task, episode_id, seed = key[len(GROUP_COLUMNS):]
+            raise DuplicateEpisodeError(f"{self.path} already holds task {task!r} episode {episode_id} seed {seed} "
+                                        f"of {'/'.join(map(str, key[:len(GROUP_COLUMNS)]))}; each (task, "
+                                        f"episode_id, seed) is recorded once")
         line = json.dumps(_plain(row), allow_nan=False, ensure_ascii=False).encode() + b"\n"
         self.run_dir.mkdir(parents=True, exist_ok=True)
         created = not self.path.exists()
@@ -118,6 +145,7 @@ class ResultsStore:
             os.fsync(fd)
         finally:
             os.close(fd)
+        self._held.add(key)
         if created:
             dir_fd = os.open(self.run_dir, os.O_RDONLY)
             try:
@@ -156,18 +184,32 @@ class ResultsStore:
 
     def done_keys(self) -> set[tuple[str, int, int]]:
         """(task, episode_id, seed) of every finished episode: what a resumed run skips."""
-        return {(row["task"], int(row["episode_id"]), int(row["seed"])) for row in self.rows()}
+        return {_row_key(row)[len(GROUP_COLUMNS):] for row in self.rows()}
 
     def write_tables(self) -> pd.DataFrame:
         """Rewrites ``episodes.parquet``, ``summary.md`` and ``summary.csv`` from the JSONL; returns the summary."""
         frame = self.frame()
         summary = summarize(frame)
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        _write_atomically(self.run_dir / PARQUET_FILE, lambda p: frame.to_parquet(p, index=False))
+        _write_atomically(self.run_dir / PARQUET_FILE, lambda p: pq.write_table(parquet_table(frame), p))
         _write_atomically(self.run_dir / SUMMARY_CSV, lambda p: summary.to_csv(p, index=False))
         markdown = summary_markdown(summary)
         _write_atomically(self.run_dir / SUMMARY_MARKDOWN, lambda p: p.write_text(markdown + "\n"))
         return summary
+
+
+def _row_key(row: Mapping[str, Any]) -> tuple:
+    """(policy, checkpoint, method, task, episode_id, seed) of a row."""
+    return (*(str(row[c]) for c in GROUP_COLUMNS), str(row["task"]), int(row["episode_id"]), int(row["seed"]))
+
+
+def parquet_table(frame: pd.DataFrame) -> pa.Table:
+    """The frame as an Arrow table with the declared ``COLUMN_TYPES`` (extra columns keep their inferred types)."""
+    fields = [pa.field(c, COLUMN_TYPES.get(c, pa.infer_type(frame[c].dropna().tolist() or [None])), nullable=True)
+              for c in frame.columns]
+    columns = [pa.array(frame[c].astype(object).where(frame[c].notna(), None).tolist(), type=field.type)
+               for c, field in zip(frame.columns, fields, strict=True)]
+    return pa.Table.from_arrays(columns, schema=pa.schema(fields))
 
 
 def rows_to_frame(rows: list[Mapping[str, Any]]) -> pd.DataFrame:

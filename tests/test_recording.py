@@ -214,6 +214,21 @@ def test_a_failing_step_is_raised_and_the_file_stays_partial(tmp_path, monkeypat
     assert not path.exists() and path.with_name("e.rrd.partial").exists()
 
 
+@pytest.mark.parametrize("interruption", [KeyboardInterrupt, RuntimeError])
+def test_an_episode_left_by_an_exception_keeps_only_a_partial_file(tmp_path, interruption):
+    """Ctrl-C or a failure mid-episode: the stream is closed, but nothing gets the final name a finished episode has."""
+    path = tmp_path / "episode001_seed0.rrd"
+    with pytest.raises(interruption), EpisodeRecorder(path, meta=META) as recorder:
+        for step, frame in enumerate(frames(3)):
+            recorder.log_step(step, frame, np.zeros(7), None, None, {"success": False})
+        raise interruption()
+    partial = path.with_name(path.name + ".partial")
+    assert not path.exists() and partial.exists()
+    assert recorder.finished  # closed: a second close is a no-op and the worker thread has ended
+    steps = {row["step"] for row in read_entities(partial)["action/x"]}
+    assert steps == {0, 1, 2}
+
+
 KILLED_AFTER_FINISH = textwrap.dedent("""
     import os, signal, sys
     import numpy as np

@@ -11,11 +11,14 @@ import textwrap
 
 import numpy as np
 import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
 import pytest
 
 from simpler_scale.results import (
     EPISODES_FILE,
     ROW_COLUMNS,
+    DuplicateEpisodeError,
     ResultsStore,
     rows_to_frame,
     summarize,
@@ -218,3 +221,32 @@ def test_write_tables_writes_parquet_csv_and_markdown_atomically(tmp_path):
     assert (tmp_path / "summary.md").read_text() == summary_markdown(summary) + "\n"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["episodes.jsonl", "episodes.parquet", "summary.csv",
                                                           "summary.md"]  # no temp files left behind
+
+
+def test_the_store_refuses_a_second_row_for_an_episode_it_holds(tmp_path):
+    store = ResultsStore(tmp_path)
+    store.append(row(task="carrot", episode_id=1, seed=0))
+    store.append(row(task="carrot", episode_id=1, seed=1))  # another seed is another episode
+    with pytest.raises(DuplicateEpisodeError, match=r"already holds task 'carrot' episode 1 seed 0"):
+        store.append(row(task="carrot", episode_id=1, seed=0, success=True))
+    with pytest.raises(DuplicateEpisodeError):  # a fresh store of the same folder knows the keys from the file
+        ResultsStore(tmp_path).append(row(task="carrot", episode_id=1, seed=1))
+    assert [(r["episode_id"], r["seed"], r["success"]) for r in store.rows()] == [(1, 0, False), (1, 1, False)]
+
+
+def test_parquet_schema_is_declared_not_inferred(tmp_path):
+    """A run without any success or uncertainty (the scripted expert's nulls) and one with them: same schema, so
+    pandas reads both files together (it failed with "Unsupported cast from int64 to null")."""
+    expert, model = ResultsStore(tmp_path / "expert"), ResultsStore(tmp_path / "model")
+    expert.append(row(policy="scripted", episode_id=0))
+    model.append(row(episode_id=0, success=True, first_success_step=41, u_mean=0.2, u_max=0.5, gamma_mean=1.1,
+                     model_calls=60, decode_failures=0))
+    for store in (expert, model):
+        store.write_tables()
+    files = [expert.run_dir / "episodes.parquet", model.run_dir / "episodes.parquet"]
+    schemas = [pq.read_schema(f) for f in files]
+    assert schemas[0] == schemas[1]
+    assert schemas[0].field("first_success_step").type == pa.int64() and schemas[0].field("u_mean").type == pa.float64()
+    both = pd.read_parquet(files)
+    assert both["policy"].tolist() == ["scripted", "spatialvla"]
+    assert both["first_success_step"].isna().tolist() == [True, False] and both["first_success_step"].iloc[1] == 41
