@@ -13,9 +13,14 @@ correlation φ of the pair. Episodes present in only one of the two runs are cou
 The "all" row pools every matched episode; it equals the mean of the task rows when each task has the same number
 of matched episodes (the benchmark's design).
 
+The report says plainly what it could not compare: a run with no episode in common with the baseline gets a warning
+and no difference table; when the runs cover different task sets, the side-by-side table and its averages use only
+the tasks every run has, and say which tasks were left out.
+
 Writes ``compare.md`` (the tables), ``compare.csv`` (the differences) and ``compare.png`` (success rates per task
 with Wilson 95 % intervals, and the paired differences with their intervals) to ``--out`` (default: a ``compare``
-folder in the baseline run). Exit code 2 with a message for folders without results.
+folder in the baseline run), and says on stderr where. Exit code 2 with a message for folders without results and for
+an ``--out`` that cannot be a folder (an existing file, a read-only parent).
 """
 
 from __future__ import annotations
@@ -26,6 +31,7 @@ import sys
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 
 from simpler_scale.results import (
@@ -40,6 +46,8 @@ from simpler_scale.results import (
 
 Z_95 = 1.959963984540054  # the standard normal's 97.5 % quantile
 ALL_TASKS = "all"
+DIFFERENCE_COLUMNS = ("run", "baseline", "task", "pairs", "baseline_rate", "run_rate", "difference", "ci_low",
+                      "ci_high", "only_run_succeeds", "only_baseline_succeeds")
 
 
 class CompareError(ValueError):
@@ -53,7 +61,10 @@ def wilson_interval(successes: int, n: int, z: float = Z_95) -> tuple[float, flo
     p = successes / n
     centre = (p + z * z / (2 * n)) / (1 + z * z / n)
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / (1 + z * z / n)
-    return max(0.0, centre - half), min(1.0, centre + half)
+    # exact at the edges: rounding would otherwise put the bound a hair inside the rate (a negative error bar)
+    lower = 0.0 if successes == 0 else max(0.0, min(p, centre - half))
+    upper = 1.0 if successes == n else min(1.0, max(p, centre + half))
+    return lower, upper
 
 
 def paired_difference_interval(a: int, b: int, c: int, d: int, z: float = Z_95) -> tuple[float, float, float]:
@@ -121,11 +132,10 @@ def paired_table(baseline: Run, run: Run) -> tuple[pd.DataFrame, int, int]:
         a, b = int((ran & base).sum()), int((ran & ~base).sum())
         c, d = int((~ran & base).sum()), int((~ran & ~base).sum())
         estimate, lower, upper = paired_difference_interval(a, b, c, d)
-        rows.append({"run": run.label, "baseline": baseline.label, "task": task, "pairs": len(pairs),
-                     "baseline_rate": 100 * base.mean() if len(pairs) else math.nan,
-                     "run_rate": 100 * ran.mean() if len(pairs) else math.nan,
-                     "difference": 100 * estimate, "ci_low": 100 * lower, "ci_high": 100 * upper,
-                     "only_run_succeeds": b, "only_baseline_succeeds": c})
+        rows.append(dict(zip(DIFFERENCE_COLUMNS, (
+            run.label, baseline.label, task, len(pairs), 100 * base.mean() if len(pairs) else math.nan,
+            100 * ran.mean() if len(pairs) else math.nan, 100 * estimate, 100 * lower, 100 * upper, b, c),
+            strict=True)))
     return pd.DataFrame(rows), only_base, only_run
 
 
@@ -139,6 +149,11 @@ def differences_markdown(table: pd.DataFrame) -> str:
     return "\n".join(lines)
 
 
+def _error_bars(below, above) -> np.ndarray:
+    """matplotlib's (2, N) ``yerr``: non-negative and finite (a bar without data gets none)."""
+    return np.clip(np.nan_to_num(np.asarray([below, above], dtype=float), nan=0.0), 0.0, None)
+
+
 def plot(runs: list[Run], differences: pd.DataFrame, path: Path) -> None:
     """Grouped bars of each run's per-task success rate (Wilson 95 % CI), and the paired differences vs the baseline."""
     import matplotlib
@@ -147,7 +162,7 @@ def plot(runs: list[Run], differences: pd.DataFrame, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     tasks = ordered_tasks(pd.concat([r.frame["task"] for r in runs]).unique())
-    panels = 2 if len(differences) else 1
+    panels = 2 if len(differences) and differences["pairs"].gt(0).any() else 1
     figure, axes = plt.subplots(1, panels, figsize=(6 * panels + 1, 4.2), squeeze=False)
     width = 0.8 / len(runs)
     rates_axis = axes[0][0]
@@ -161,7 +176,7 @@ def plot(runs: list[Run], differences: pd.DataFrame, path: Path) -> None:
             low_err.append(100 * (rate - low))
             high_err.append(100 * (high - rate))
         positions = [t + (index - (len(runs) - 1) / 2) * width for t in range(len(tasks))]
-        rates_axis.bar(positions, rates, width, yerr=[low_err, high_err], capsize=3, label=run.label,
+        rates_axis.bar(positions, rates, width, yerr=_error_bars(low_err, high_err), capsize=3, label=run.label,
                        color=f"C{index}")
     rates_axis.set_xticks(range(len(tasks)), tasks)
     rates_axis.set_ylim(0, 100)
@@ -172,11 +187,11 @@ def plot(runs: list[Run], differences: pd.DataFrame, path: Path) -> None:
         diff_axis = axes[0][1]
         others = [run.label for run in runs[1:]]
         width = 0.8 / len(others)
-        labels = [*tasks, ALL_TASKS]
+        labels = list(dict.fromkeys(differences["task"]))  # the tasks with pairs, then the pooled row
         for index, label in enumerate(others):
             rows = differences[differences["run"] == label].set_index("task").reindex(labels)
             positions = [t + (index - (len(others) - 1) / 2) * width for t in range(len(labels))]
-            error = [rows["difference"] - rows["ci_low"], rows["ci_high"] - rows["difference"]]
+            error = _error_bars(rows["difference"] - rows["ci_low"], rows["ci_high"] - rows["difference"])
             diff_axis.bar(positions, rows["difference"], width, yerr=error, capsize=3, label=f"{label} − baseline",
                           color=f"C{index + 1}")  # the run's colour in the left panel
         diff_axis.axhline(0, color="black", linewidth=0.8)
@@ -189,31 +204,77 @@ def plot(runs: list[Run], differences: pd.DataFrame, path: Path) -> None:
     plt.close(figure)
 
 
-def compare(run_dirs: list[Path], out: Path | None = None) -> str:
-    """Runs the comparison, writes the outputs and returns the Markdown report."""
+def common_tasks(runs: list[Run]) -> tuple[list[str], list[str]]:
+    """The tasks every run has, and the lines naming the tasks some run lacks (empty when all runs agree)."""
+    task_sets = [set(run.frame["task"]) for run in runs]
+    common = set.intersection(*task_sets)
+    notes = [f"{task} (only in {', '.join(r.label for r, tasks in zip(runs, task_sets, strict=True) if task in tasks)})"
+             for task in ordered_tasks(set.union(*task_sets) - common)]
+    return ordered_tasks(common), notes
+
+
+def prepare_out(out: Path) -> Path:
+    """Creates the output folder, or says in one line why it cannot be one."""
+    if out.exists() and not out.is_dir():
+        raise CompareError(f"--out {out} is an existing file; pass a folder for compare.md, compare.csv, compare.png")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".compare-write-test"
+        probe.touch()
+        probe.unlink()
+    except OSError as error:
+        raise CompareError(f"--out {out} cannot be written ({error.strerror or error}); pass a writable folder") \
+            from None
+    return out
+
+
+def compare(run_dirs: list[Path], out: Path | None = None, warn=lambda message: None) -> str:
+    """Runs the comparison, writes the outputs and returns the Markdown report; ``warn`` gets each caveat as a line
+    (they are in the report too)."""
     runs = [load_run(Path(p)) for p in run_dirs]
+    out = prepare_out(Path(out) if out is not None else runs[0].path / "compare")
     labels = [r.label for r in runs]
     if len(set(labels)) < len(labels):
         for run in runs:
             run.label = str(run.path)
+    tasks, left_out = common_tasks(runs)
+    warnings = []
+    if not tasks:
+        warnings.append("the runs have no task in common: there is nothing to compare side by side")
+    elif left_out:
+        warnings.append(f"the runs cover different tasks; the tables and averages below use only the tasks every "
+                        f"run has ({', '.join(tasks)}). Left out: {'; '.join(left_out)}")
     summaries = []
     for run in runs:
-        summary = summarize(run.frame)
+        summary = summarize(run.frame[run.frame["task"].isin(tasks)])
         summary.insert(0, "run", run.label)
         summaries.append(summary)
-    sections = ["## Runs", "", summary_markdown(pd.concat(summaries, ignore_index=True), ("run", *GROUP_COLUMNS))]
+    title = "## Runs" if not left_out else f"## Runs (common tasks only: {', '.join(tasks) or 'none'})"
+    sections = [title, "", summary_markdown(pd.concat(summaries, ignore_index=True), ("run", *GROUP_COLUMNS))]
     tables = []
     for run in runs[1:]:
         table, only_base, only_run = paired_table(runs[0], run)
+        heading = f"## {run.label} vs baseline {runs[0].label} (paired by task, episode_id, seed)"
+        unmatched = (f"Unmatched episodes, excluded: {only_base} only in {runs[0].label}, {only_run} only in "
+                     f"{run.label}.")
+        if table.loc[table["task"] == ALL_TASKS, "pairs"].item() == 0:
+            warnings.append(f"{run.label} has no episode in common with the baseline {runs[0].label} (same task, "
+                            f"episode_id and seed): no paired difference can be computed")
+            sections += ["", heading, "", "**No paired episodes: nothing to compare.** " + unmatched]
+            continue
         tables.append(table)
-        sections += ["", f"## {run.label} vs baseline {runs[0].label} (paired by task, episode_id, seed)", "",
-                     differences_markdown(table), "",
-                     f"Unmatched episodes, excluded: {only_base} only in {runs[0].label}, {only_run} only in "
-                     f"{run.label}."]
-    differences = pd.concat(tables, ignore_index=True) if tables else pd.DataFrame()
+        if only_base or only_run:
+            warnings.append(f"{run.label} vs {runs[0].label}: {only_base + only_run} episode(s) have no pair and are "
+                            f"left out ({only_base} only in {runs[0].label}, {only_run} only in {run.label})")
+        if left_out:
+            table.loc[table["task"] == ALL_TASKS, "task"] = f"{ALL_TASKS} (common tasks)"
+        sections += ["", heading, "", differences_markdown(table), "", unmatched]
+    if warnings:
+        sections = ["## Warnings", "", *(f"- {w}" for w in warnings), "", *sections]
+    for message in warnings:
+        warn(message)
+    differences = pd.concat(tables, ignore_index=True) if tables else pd.DataFrame(columns=DIFFERENCE_COLUMNS)
     report = "\n".join(sections)
-    out = Path(out) if out is not None else runs[0].path / "compare"
-    out.mkdir(parents=True, exist_ok=True)
     (out / "compare.md").write_text(report + "\n")
     differences.to_csv(out / "compare.csv", index=False)
     plot(runs, differences, out / "compare.png")
@@ -227,11 +288,13 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=None, help="output folder (default: RUN_DIR[0]/compare)")
     args = parser.parse_args(argv)
     try:
-        report = compare(args.run_dirs, args.out)
+        report = compare(args.run_dirs, args.out, warn=lambda message: print(f"warning: {message}", file=sys.stderr))
     except CompareError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2
     print(report)
+    out = args.out if args.out is not None else args.run_dirs[0] / "compare"
+    print(f"wrote {out / 'compare.md'}, {out / 'compare.csv'} and {out / 'compare.png'}", file=sys.stderr)
     return 0
 
 

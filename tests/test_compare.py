@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import subprocess
 import sys
+from pathlib import Path
 
 import pandas as pd
 import pytest
@@ -141,3 +142,80 @@ def test_bad_run_folders_exit_2_with_a_message_and_no_traceback(tmp_path, case):
     assert result.returncode == 2
     assert result.stderr.startswith("error: ") and str(folder) in result.stderr
     assert "Traceback" not in result.stderr
+
+
+def run_compare_cli(*args) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "simpler_scale.compare", *map(str, args)], capture_output=True,
+                          text=True, timeout=120)
+
+
+def test_runs_without_common_episodes_are_said_to_be_incomparable(tmp_path):
+    baseline = write_run(tmp_path / "a", "greedy", {("carrot", e, 0): e < 2 for e in range(4)})
+    other = write_run(tmp_path / "b", "scale", {("carrot", e, 1): True for e in range(4)})  # another seed
+    result = run_compare_cli(baseline, other, "--out", tmp_path / "out")
+    assert result.returncode == 0, result.stderr
+    assert "warning: b has no episode in common with the baseline a" in result.stderr
+    assert "| all | 0 |" not in result.stdout and "No paired episodes: nothing to compare." in result.stdout
+    assert f"wrote {tmp_path / 'out' / 'compare.md'}" in result.stderr
+    assert (tmp_path / "out" / "compare.png").exists()
+
+
+def test_different_task_sets_average_over_the_common_tasks_only_and_plot(tmp_path):
+    """spoon is only in the baseline (and all its episodes succeed: a rate of exactly 100 % used to give a
+    negative Wilson error bar and crash the plot after the tables were written)."""
+    baseline = write_run(tmp_path / "a", "greedy", {("carrot", e, 0): e < 1 for e in range(4)}
+                         | {("spoon", e, 0): True for e in range(4)})
+    other = write_run(tmp_path / "b", "scale", {("carrot", e, 0): e < 3 for e in range(4)})
+    result = run_compare_cli(baseline, other, "--out", tmp_path / "out")
+    assert result.returncode == 0, result.stderr
+    assert "warning: the runs cover different tasks" in result.stderr and "spoon (only in a)" in result.stderr
+    report = (tmp_path / "out" / "compare.md").read_text()
+    assert "## Runs (common tasks only: carrot)" in report
+    assert "| a | spatialvla | tiny | greedy | 1 | 4 | 25.0 | 25.0 |" in report  # average over carrot alone
+    assert "| all (common tasks) | 4 | 25.0 | 75.0 | +50.0 |" in report
+    assert (tmp_path / "out" / "compare.png").read_bytes()[:4] == b"\x89PNG"
+
+
+def test_wilson_bounds_never_cross_the_rate():
+    for n in range(1, 60):
+        for successes in (0, n):
+            low, high = wilson_interval(successes, n)
+            assert low <= successes / n <= high
+
+
+def _read_only_folder(tmp_path):
+    folder = tmp_path / "locked"
+    folder.mkdir()
+    folder.chmod(0o500)
+    try:
+        (folder / "probe").touch()  # root ignores permissions: fall back to a read-only file system
+    except OSError:
+        return folder
+    (folder / "probe").unlink()
+    if Path("/sys").is_dir() and _cannot_create(Path("/sys")):
+        return Path("/sys")
+    pytest.skip("no read-only folder to test with (running as root without a read-only /sys)")
+
+
+def _cannot_create(folder: Path) -> bool:
+    try:
+        (folder / "simpler-scale-probe").mkdir()
+    except OSError:
+        return True
+    (folder / "simpler-scale-probe").rmdir()
+    return False
+
+
+@pytest.mark.parametrize("case", ["existing file", "read-only parent"])
+def test_an_unusable_out_exits_2_with_one_line(runs, tmp_path, case):
+    if case == "existing file":
+        out = tmp_path / "taken"
+        out.write_text("mine")
+    else:
+        out = _read_only_folder(tmp_path) / "comparison"
+    result = run_compare_cli(runs[0], runs[1], "--out", out)
+    assert result.returncode == 2
+    assert result.stderr.startswith(f"error: --out {out}") and len(result.stderr.strip().splitlines()) == 1
+    assert "Traceback" not in result.stderr
+    if case == "existing file":
+        assert out.read_text() == "mine"
