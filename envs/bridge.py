@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from envs.assets import AssetDir, missing_files, resolve_asset_dir
+from envs.assets import AssetDir, identify, missing_files, resolve_asset_dir
 from envs.frames import axis_angle_to_controller_euler, bridge_state, gripper_opening, pose_in_frame
 from envs.tasks import Task, get_task
 from envs.vulkan import explained_render_failures
@@ -194,7 +194,7 @@ def _import_maniskill(asset_dir: AssetDir) -> AssetDir:
     if active.resolve() == asset_dir.path:
         return asset_dir
     if not missing_files(active):
-        return AssetDir(active.resolve(), "MS_ASSET_DIR (fixed when mani_skill was imported)")
+        return identify(active)
     raise RuntimeError(
         f"mani_skill was imported before make_env with its asset folder at {active}, which lacks the Bridge assets "
         f"(found at {asset_dir.path}). Set MS_ASSET_DIR={asset_dir.path} before anything imports mani_skill."

@@ -4,6 +4,7 @@ sign, observations, assets and the Vulkan error. Pure helpers (registry, frames,
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -16,7 +17,7 @@ from transforms3d.euler import euler2mat
 from transforms3d.quaternions import quat2mat
 
 from envs import TASKS, StepInfo, UnknownTaskError, get_task, make_env, parse_episodes
-from envs.assets import REQUIRED_FILES, AssetsNotFoundError, missing_files, resolve_asset_dir
+from envs.assets import REQUIRED_FILES, AssetsNotFoundError, identify, missing_files, resolve_asset_dir
 from envs.frames import (
     DEFAULT_ROT,
     axis_angle_to_controller_euler,
@@ -109,11 +110,44 @@ def test_asset_resolution_order(tmp_path, monkeypatch):
     explicit = _fake_asset_dir(tmp_path / "explicit")
     shared = _fake_asset_dir(tmp_path / "shared" / "maniskill-assets")
     monkeypatch.setenv("MS_ASSET_DIR", str(explicit))
-    assert resolve_asset_dir(allow_download=False).source == "MS_ASSET_DIR"
-    monkeypatch.setenv("MS_ASSET_DIR", str(_fake_asset_dir(tmp_path / "partial", complete=False)))
-    with pytest.warns(UserWarning, match="lacks"):
-        found = resolve_asset_dir(allow_download=False)
-    assert (found.path, found.source) == (shared.resolve(), "shared offline copy")
+    assert resolve_asset_dir(allow_download=False).path == explicit.resolve()
+    monkeypatch.delenv("MS_ASSET_DIR")
+    assert resolve_asset_dir(allow_download=False).path == shared.resolve()
+
+
+@pytest.mark.parametrize("kind", ["empty", "partial"])
+def test_an_explicit_asset_dir_without_the_assets_is_an_error_not_a_fallback(tmp_path, monkeypatch, kind):
+    monkeypatch.setenv("SIMPLER_SHARED", str(tmp_path / "shared"))
+    _fake_asset_dir(tmp_path / "shared" / "maniskill-assets")  # a complete copy it must not fall back to
+    named = tmp_path / kind
+    named.mkdir()
+    if kind == "partial":
+        _fake_asset_dir(named, complete=False)
+    monkeypatch.setenv("MS_ASSET_DIR", str(named))
+    with pytest.raises(AssetsNotFoundError, match=rf"MS_ASSET_DIR={named} lacks \d+ of the Bridge asset files"):
+        resolve_asset_dir(allow_download=False)
+
+
+def test_the_recorded_asset_source_identifies_the_copy_not_how_it_was_found(tmp_path, monkeypatch):
+    """The same files give the same label whether MS_ASSET_DIR names them or the search finds them; the offline
+    copy is labelled a stand-in, a copy with other stage files official, and any changed file changes the label."""
+    shared = shared_path("maniskill-assets")
+    monkeypatch.setenv("SIMPLER_SHARED", str(shared.parent))
+    monkeypatch.delenv("MS_ASSET_DIR", raising=False)
+    found = resolve_asset_dir(allow_download=False)
+    monkeypatch.setenv("MS_ASSET_DIR", str(shared))
+    named = resolve_asset_dir(allow_download=False)
+    assert found == named and found.kind == "stand-in"
+    assert found.source == f"stand-in sha256:{found.fingerprint} {shared.resolve()}" and len(found.fingerprint) == 16
+    copy = tmp_path / "official"
+    shutil.copytree(shared / "data", copy / "data")
+    stages = copy / "data/tasks/bridge_v2_real2sim_dataset/stages"
+    for stage in stages.glob("*.glb"):
+        stage.write_bytes(b"glTF another table")
+    eggplant = copy / "data/tasks/bridge_v2_real2sim_dataset/custom/models/eggplant"
+    (eggplant / "textured.obj").write_text("o eggplant with its own visual mesh\n")
+    other = identify(copy)
+    assert other.kind == "official" and other.fingerprint != found.fingerprint
 
 
 def test_missing_assets_name_the_files_and_the_download_command(tmp_path, monkeypatch):
@@ -246,7 +280,7 @@ def test_observation_holds_image_instruction_and_bridge_state(bridge_envs):
         assert np.abs(observation.state[3:5]).max() < 0.1  # the start pose is close to top-down
         assert observation.extras["task"] == name and observation.extras["episode_id"] == 1
         assert env.asset_dir == bridge_envs["spoon"].asset_dir  # resolved once per process, label included
-        assert env.asset_dir.source in ("MS_ASSET_DIR", "shared offline copy", "ManiSkill default (~/.maniskill)")
+        assert env.asset_dir.source.startswith(("stand-in sha256:", "official sha256:"))
         import mani_skill
 
         assert Path(mani_skill.ASSET_DIR) == env.asset_dir.path / "data"
