@@ -7,6 +7,7 @@ its asset folder when ``mani_skill`` is first imported). Frames and conventions:
 
 from __future__ import annotations
 
+import logging
 import os
 import sys
 import time
@@ -183,12 +184,37 @@ def maniskill_assets(allow_download: bool = True) -> AssetDir:
     return _ASSETS
 
 
+HARMLESS_MANISKILL_WARNINGS = (
+    "Mimic targets dictionary is missing for controller config",  # WidowX's 2-joint gripper: its guess is right
+    "No initial pose set for actor builder of",  # the Bridge scenes place every object at reset
+)
+
+
+class _DropHarmless(logging.Filter):
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not record.getMessage().startswith(HARMLESS_MANISKILL_WARNINGS)
+
+
+def _route_maniskill_logging() -> None:
+    """ManiSkill logs through its own coloured stderr handler, which interleaves ANSI-coloured lines with ours: drop
+    the known-harmless warnings and hand the rest to the application's logging (plain text, its handlers)."""
+    from mani_skill.utils.logging_utils import logger as maniskill_log  # named "mani_skill " (trailing space)
+
+    maniskill_log.handlers.clear()
+    maniskill_log.setLevel(logging.WARNING)
+    maniskill_log.propagate = True
+    if not any(isinstance(f, _DropHarmless) for f in maniskill_log.filters):
+        maniskill_log.addFilter(_DropHarmless())
+
+
 def _import_maniskill(asset_dir: AssetDir) -> AssetDir:
     """Imports ManiSkill with ``MS_ASSET_DIR`` at ``asset_dir`` (unless already imported); the folder it uses."""
     if "mani_skill" not in sys.modules:
         os.environ["MS_ASSET_DIR"] = str(asset_dir.path)
     import mani_skill
     import mani_skill.envs  # registers the Bridge envs
+
+    _route_maniskill_logging()
 
     active = Path(mani_skill.ASSET_DIR).parent
     if active.resolve() == asset_dir.path:

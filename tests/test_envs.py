@@ -327,3 +327,16 @@ def _quat(rotation: np.ndarray) -> np.ndarray:
     from transforms3d.quaternions import mat2quat
 
     return mat2quat(rotation)
+
+
+@pytest.mark.sim
+def test_maniskill_warnings_go_through_logging_without_colours_and_harmless_ones_are_dropped(bridge_envs, caplog):
+    from mani_skill.utils.logging_utils import logger as maniskill_log
+
+    assert not maniskill_log.handlers and maniskill_log.propagate  # no coloured handler of its own any more
+    with caplog.at_level("WARNING"):
+        maniskill_log.warning("No initial pose set for actor builder of bridge_carrot_generated_modified, …")
+        maniskill_log.warning("Mimic targets dictionary is missing for controller config for widowx250s, …")
+        maniskill_log.warning("something ManiSkill wants the user to know")
+    assert [r.getMessage() for r in caplog.records] == ["something ManiSkill wants the user to know"]
+    assert "\x1b[" not in caplog.text

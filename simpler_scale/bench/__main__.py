@@ -1,24 +1,49 @@
-"""Dispatches ``python -m simpler_scale.bench NAME [ARGS]`` to ``simpler_scale.bench.NAME.main(ARGS)``."""
+"""Dispatches ``python -m simpler_scale.bench NAME [ARGS]`` to ``simpler_scale.bench.NAME.main(ARGS)``.
+
+Benchmarks measure side by side in one run and print ratios; they are not tests."""
 
 from __future__ import annotations
 
+import ast
 import importlib
 import pkgutil
 import sys
+from pathlib import Path
 
 import simpler_scale.bench as package
 
+HELP_FLAGS = ("-h", "--help")
 
-def benchmarks() -> list[str]:
-    return sorted(m.name for m in pkgutil.iter_modules(package.__path__) if not m.name.startswith("_"))
+
+def benchmarks() -> dict[str, str]:
+    """Benchmark name → the first line of its module docstring."""
+    names = sorted(m.name for m in pkgutil.iter_modules(package.__path__) if not m.name.startswith("_"))
+    return {name: _summary(name) for name in names}
+
+
+def _summary(name: str) -> str:
+    """The docstring's first line, read from the source: listing must not import every benchmark's dependencies."""
+    doc = ast.get_docstring(ast.parse((Path(package.__path__[0]) / f"{name}.py").read_text(encoding="utf-8")))
+    first_paragraph = " ".join(doc.split("\n\n")[0].split()) if doc else ""
+    return first_paragraph.split(". ")[0].removesuffix(".")
+
+
+def usage(names: dict[str, str]) -> str:
+    width = max(map(len, names), default=0)
+    listing = "\n".join(f"  {name:<{width}}  {summary}" for name, summary in names.items())
+    return (f"usage: python -m simpler_scale.bench NAME [ARGS]   (python -m simpler_scale.bench NAME --help for a "
+            f"benchmark's options)\n\nbenchmarks:\n{listing}")
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     names = benchmarks()
-    if not argv or argv[0] not in names:
-        print(f"usage: python -m simpler_scale.bench NAME [ARGS]; NAME is one of: {', '.join(names)}", file=sys.stderr)
-        return 2 if argv else 0
+    if not argv or argv[0] in HELP_FLAGS:
+        print(usage(names))
+        return 0
+    if argv[0] not in names:
+        print(f"error: unknown benchmark {argv[0]!r}; choose from {', '.join(names)}", file=sys.stderr)
+        return 2
     return importlib.import_module(f"{package.__name__}.{argv[0]}").main(argv[1:]) or 0
 
 
