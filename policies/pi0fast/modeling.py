@@ -142,12 +142,13 @@ def load_weights(model: Pi0FastModel, tensors: dict[str, tuple[Path, str, tuple[
     """Copies the checkpoint (as ``dtype``, onto ``device``) into ``model``, checking names and shapes against the
     module's own."""
     expected = {k: tuple(v.shape) for k, v in model.paligemma.state_dict().items()}
+    source = ", ".join(sorted({str(file) for file, _, _ in tensors.values()})) or "the checkpoint"
     tensors = dict(tensors)
     if HEAD_KEY in tensors and EMBED_KEY in tensors:
         tensors.pop(EMBED_KEY if layout == "lerobot" else HEAD_KEY)
     tied = tensors.pop(HEAD_KEY, None) or tensors.get(EMBED_KEY)
     if tied is None:
-        raise WeightLoadError(f"the checkpoint has neither {HEAD_KEY} nor {EMBED_KEY}")
+        raise WeightLoadError(f"{source} has neither {HEAD_KEY} nor {EMBED_KEY}")
     tensors[EMBED_KEY] = tied
     wanted = set(expected) - {HEAD_KEY}
     missing = sorted(wanted - set(tensors))
@@ -157,7 +158,7 @@ def load_weights(model: Pi0FastModel, tensors: dict[str, tuple[Path, str, tuple[
     problems = [f"{len(items)} {what}: {', '.join(items[:20])}" for what, items in
                 (("missing", missing), ("unexpected", unexpected), ("with mismatched shapes", mismatched)) if items]
     if problems:
-        raise WeightLoadError("the checkpoint does not fit the π0-FAST model: " + "; ".join(problems))
+        raise WeightLoadError(f"{source} does not fit the π0-FAST model: " + "; ".join(problems))
     state = {}
     for file in {file for file, _, _ in tensors.values()}:
         with safe_open(file, "pt", device=str(device)) as handle:
