@@ -28,7 +28,7 @@ SAFETENSORS_MAX_HEADER = 100_000_000  # the format's own limit on the JSON heade
 
 
 class CheckpointError(ValueError):
-    """Something is wrong with a checkpoint; the message names the file (and key or tensor) and what was expected."""
+    """A checkpoint that cannot be used as given; the message names the file and what was expected."""
 
 
 class CheckpointNotFoundError(CheckpointError, FileNotFoundError):
