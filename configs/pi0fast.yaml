@@ -5,6 +5,8 @@ policy: pi0fast
 checkpoint: null
 checkpoint_aliases: {}
 policy_options: {}          # passed to policies.pi0fast.load (e.g. chunk execution)
+# The largest vocabulary slice a sampled position sees: the FAST ids (tiny: 1024, real: 2048). It bounds decoding.eps: eps * (|V| - 1) < 1.
+largest_vocab_slice: 2048
 
 decoding:
   # SCALE samples the first 5 FAST tokens (the low-frequency DCT coefficients), the rest stay greedy.
@@ -12,6 +14,7 @@ decoding:
   sampled_positions: 5
   eps: 1.0e-12
 
+# SCALE: T0 > 0, 0 <= alpha <= 1, kappa >= 1, sensitivity >= 0.
 scale:
   T0: 0.3
   alpha: 0.66

@@ -5,6 +5,8 @@ checkpoint_aliases:
   zero-shot: IPEC-COMMUNITY/spatialvla-4b-224-pt
   fine-tuned: IPEC-COMMUNITY/spatialvla-4b-224-sft-bridge
 policy_options: {}          # passed to policies.spatialvla.load (e.g. unnorm_key)
+# The largest vocabulary slice a sampled position sees: its translation block (4096 ids in the tiny and the real checkpoints). It bounds decoding.eps: eps * (|V| - 1) < 1.
+largest_vocab_slice: 4096
 
 decoding:
   # A SpatialVLA call generates 4 steps x [translation, rotation, gripper]; the sampling methods draw the
@@ -12,6 +14,7 @@ decoding:
   sampled_positions: 3
   eps: 1.0e-12
 
+# SCALE: T0 > 0, 0 <= alpha <= 1, kappa >= 1, sensitivity >= 0.
 scale:
   T0: 0.3
   alpha: 0.8

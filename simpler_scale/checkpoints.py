@@ -14,7 +14,11 @@ WEIGHT_FILES = ("*.json", "*.safetensors", "*.model", "**/*.json", "**/*.safeten
 DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch.float16}
 
 
-class CheckpointNotFoundError(FileNotFoundError):
+class CheckpointError(ValueError):
+    """A checkpoint that cannot be used as given; the message names the file and what was expected."""
+
+
+class CheckpointNotFoundError(CheckpointError, FileNotFoundError):
     """The checkpoint is neither a local folder nor reachable on the Hub."""
 
 

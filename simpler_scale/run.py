@@ -3,20 +3,25 @@
 Example:
     python -m simpler_scale.run --policy spatialvla --checkpoint tiny --method scale --tasks carrot --episodes 0:2 --record
 
-Re-running a command with the same ``--out`` resumes it: finished episodes are skipped. Exit codes: 0 done,
-2 a usage or configuration error (the message lists the valid choices), 130 interrupted (finished episodes are kept).
+Re-running a command with the same ``--out`` resumes it: finished episodes are skipped. ``--from RUN_DIR`` (or
+``--config RUN_DIR/config.yaml``) reruns a folder's own configuration. Exit codes: 0 done, 2 a usage or configuration
+error (one line naming the setting, its value and what is allowed), 130 interrupted (Ctrl-C), 143 terminated
+(SIGTERM); finished episodes are kept either way.
 """
 
 from __future__ import annotations
 
 import argparse
 import logging
+import os
+import shlex
+import signal
 import sys
 from pathlib import Path
 
-import yaml
-
+from simpler_scale import run_folder
 from simpler_scale.config import (
+    EXECUTION_KEYS,
     ConfigError,
     available_policies,
     build_run_method,
@@ -29,16 +34,28 @@ from simpler_scale.recording import DEFAULT_VIEWER_URL
 
 log = logging.getLogger("simpler_scale")
 
+CONSOLE_SCRIPT = "simpler-scale"
+EXIT_USAGE, EXIT_INTERRUPTED, EXIT_TERMINATED = 2, 130, 143
+
 
 class UsageError(Exception):
     """A mistake in the command line or configuration: reported in one message, exit code 2."""
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM (what schedulers send), raised where Ctrl-C would be so both stop the run the same way."""
+
+
+def _prog() -> str:
+    return CONSOLE_SCRIPT if Path(sys.argv[0]).name == CONSOLE_SCRIPT else "python -m simpler_scale.run"
+
+
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="python -m simpler_scale.run", description=__doc__.split("\n\n")[0],
+    parser = argparse.ArgumentParser(prog=_prog(), description=__doc__.split("\n\n")[0],
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--policy", required=True, choices=available_policies())
-    parser.add_argument("--method", default="greedy", help=f"decoding method: {', '.join(method_names())}")
+    parser.add_argument("--policy", choices=available_policies(), help="the backbone (required unless --config / "
+                                                                        "--from names it)")
+    parser.add_argument("--method", help=f"decoding method (default greedy): {', '.join(method_names())}")
     parser.add_argument("--checkpoint", help="local folder, Hugging Face Hub id, an alias from the policy's YAML, "
                                              "or 'tiny' (untrained tiny model); default: the policy's official one")
     parser.add_argument("--tasks", help="comma-separated short names or env ids, or 'all' (default: all four)")
@@ -48,65 +65,68 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--record", action="store_true", default=None, help="write one Rerun .rrd per episode")
     parser.add_argument("--rerun-connect", nargs="?", const=DEFAULT_VIEWER_URL, metavar="ADDRESS",
                         help=f"also stream live to a running Rerun viewer (default {DEFAULT_VIEWER_URL})")
-    parser.add_argument("--config", type=Path, help="a YAML file overriding the policy's config")
+    source = parser.add_mutually_exclusive_group()
+    source.add_argument("--config", type=Path, help="a YAML file overriding the policy's config (a run folder's own "
+                                                    "config.yaml included)")
+    source.add_argument("--from", dest="from_run", type=Path, metavar="RUN_DIR",
+                        help="rerun the configuration of an earlier run folder (its config.yaml)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override one config key, e.g. --set scale.T0=0.5 (repeatable)")
-    parser.add_argument("--device", help="cpu or cuda (default from config: cpu)")
-    parser.add_argument("--dtype", choices=["float32", "bfloat16", "float16"], help="model dtype")
+    parser.add_argument("--device", help="cpu, cuda or cuda:N (default from config: cpu)")
+    parser.add_argument("--dtype", help="model dtype: float32, bfloat16 or float16")
+    parser.add_argument("--batch-size", help="episodes of one task played in lock-step (default 1)")
+    parser.add_argument("--executor", help="local (default) or ray")
+    parser.add_argument("--workers", help="policy replicas (default 1)")
+    parser.add_argument("--ray-address", help="the Ray cluster to join (default: start a local one)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar (log lines only)")
     return parser.parse_args(argv)
 
 
-def _parse_int_list(text: str, what: str) -> list[int]:
-    try:
-        values = [int(part) for part in text.split(",") if part.strip()]
-    except ValueError:
-        raise UsageError(f"--{what} takes comma-separated integers, got {text!r}") from None
-    if not values:
-        raise UsageError(f"--{what} is empty")
-    return values
+FLAG_KEYS = ("method", "checkpoint", "tasks", "episodes", "seeds", "device", "dtype", "batch_size", "executor",
+             "workers", "ray_address")
+"""Flags that set the config key of the same name (validated like any other source)."""
 
 
-def build_config(args: argparse.Namespace) -> dict:
-    overrides = list(args.set)
-    for key in ("device", "dtype"):
-        if getattr(args, key) is not None:
-            overrides.append(f"{key}={getattr(args, key)}")
-    config = resolve(args.policy, args.config, overrides)
-    if args.tasks is not None:
-        config["tasks"] = args.tasks
-    if args.episodes is not None:
-        config["episodes"] = args.episodes
-    if args.seeds is not None:
-        config["seeds"] = _parse_int_list(args.seeds, "seeds")
-    if args.record is not None:
-        config["record"] = True
-    config["checkpoint"] = resolve_checkpoint_alias(config, args.checkpoint)
-    if config["checkpoint"] is None:
-        raise UsageError(f"policy {args.policy!r} has no official checkpoint to default to; pass --checkpoint with a "
-                         f"local folder or hub id, or --checkpoint tiny for the untrained tiny model")
-    config["method"] = args.method
-    device = str(config["device"])
-    if device != "cpu" and device != "cuda" and not device.startswith("cuda:"):
-        raise UsageError(f"device {device!r} is not one of cpu, cuda, cuda:N")
-    if device.startswith("cuda"):
+def _cuda_check(config: dict) -> None:
+    needs = [f"device = {config['device']!r}"] if str(config["device"]).startswith("cuda") else []
+    needs += [f"env.{key} = {value!r}" for key, value in config["env"].items() if value != "cpu"]
+    if needs:
         import torch
 
         if not torch.cuda.is_available():
-            raise UsageError(f"--device {device}: CUDA is not available on this machine; use --device cpu")
+            raise UsageError(f"{needs[0]}: CUDA is not available on this machine; use cpu")
+
+
+def build_config(args: argparse.Namespace) -> dict:
+    """The validated configuration: defaults ← backbone ← --config/--from ← --set ← flags; checks need no env."""
+    settings = {key: getattr(args, key) for key in FLAG_KEYS if getattr(args, key) is not None}
+    if args.record is not None:
+        settings["record"] = True
+    config_file = args.from_run / run_folder.CONFIG_FILE if args.from_run is not None else args.config
+    config = resolve(args.policy, config_file, list(args.set), settings)
+    config["checkpoint"] = resolve_checkpoint_alias(config, None)
+    if config["checkpoint"] is None:
+        raise UsageError(f"policy {config['policy']!r} has no official checkpoint to default to; pass --checkpoint "
+                         f"with a local folder or hub id, or --checkpoint tiny for the untrained tiny model")
+    if config["policy"] == "scripted" and config["method"] != "greedy":
+        raise UsageError("the scripted expert takes no decoding method: use --method greedy (the default)")
+    _cuda_check(config)
     return config
 
 
-def select_tasks(spec: str | list[str]):
-    from envs import TASKS, get_task
+def _check_viewer(address: str | None, record: bool) -> None:
+    """Without --record a live viewer is the only sink: it must be listening now, not after the model loaded."""
+    if address is None:
+        return
+    from simpler_scale.recording import viewer_reachable, viewer_url
 
-    names = spec.split(",") if isinstance(spec, str) else list(spec)
-    if names == ["all"]:
-        return list(TASKS.values())
-    tasks = [get_task(name.strip()) for name in names if name.strip()]
-    if not tasks:
-        raise ValueError(f"--tasks names no task; use short names or env ids ({', '.join(TASKS)}) or 'all'")
-    return tasks
+    try:
+        url = viewer_url(address)
+    except ValueError as error:
+        raise UsageError(f"--rerun-connect: {error}") from None
+    if not record and not viewer_reachable(url):
+        raise UsageError(f"--rerun-connect: no Rerun viewer listens at {url}; start one (`rerun`, or "
+                         f"`rerun --web-viewer` on a headless machine) or add --record to write .rrd files")
 
 
 def default_out(config: dict) -> Path:
@@ -114,23 +134,11 @@ def default_out(config: dict) -> Path:
     return Path("runs") / f"{config['policy']}_{checkpoint}_{config['method']}"
 
 
-def prepare_run_dir(out: Path, config: dict, digest: str) -> None:
-    """Creates the run folder, or checks that an existing one holds the same configuration (resume)."""
-    out.mkdir(parents=True, exist_ok=True)
-    saved = out / "config.yaml"
-    if saved.exists():
-        previous = yaml.safe_load(saved.read_text()) or {}
-        if previous.get("config_hash") != digest:
-            raise UsageError(f"{out} holds a run with another configuration (hash {previous.get('config_hash')} vs "
-                             f"{digest}); choose another --out to start a new run")
-    tmp = saved.with_suffix(".tmp")
-    tmp.write_text(yaml.safe_dump({**config, "config_hash": digest}, sort_keys=False))
-    tmp.replace(saved)
-
-
 def _setup_logging(out: Path) -> None:
     log.setLevel(logging.INFO)
-    log.handlers.clear()
+    for handler in list(log.handlers):
+        handler.close()
+        log.removeHandler(handler)
     console = logging.StreamHandler(sys.stderr)
     console.setFormatter(logging.Formatter("%(message)s"))
     file = logging.FileHandler(out / "run.log")
@@ -140,69 +148,105 @@ def _setup_logging(out: Path) -> None:
     log.propagate = False
 
 
+def _raise_terminated(signum, _frame) -> None:
+    raise Terminated(signal.Signals(signum).name)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
+    previous = signal.signal(signal.SIGTERM, _raise_terminated)
     try:
-        return _run(args)
-    except (UsageError, ConfigError, MethodError) as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("interrupted: finished episodes are saved; re-run the same command to resume", file=sys.stderr)
-        return 130
+        return _run(args, argv if argv is not None else sys.argv[1:])
+    except (UsageError, ConfigError, MethodError, run_folder.RunFolderError, *_loading_errors()) as error:
+        print(f"error: {' '.join(str(error).split())}", file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt as interruption:
+        terminated = isinstance(interruption, Terminated)
+        print(f"{'terminated' if terminated else 'interrupted'}: finished episodes are saved; re-run the same "
+              f"command to resume", file=sys.stderr)
+        return EXIT_TERMINATED if terminated else EXIT_INTERRUPTED
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
-def _run(args: argparse.Namespace) -> int:
+def _loading_errors() -> tuple[type[Exception], ...]:
+    """What loading a policy raises for a user's mistake (a bad checkpoint folder, an unknown policy option)."""
+    import policies
+    from simpler_scale.checkpoints import CheckpointError
+
+    return CheckpointError, policies.PolicyOptionError
+
+
+def _run(args: argparse.Namespace, argv: list[str]) -> int:
     config = build_config(args)
-    if config["policy"] == "scripted" and config["method"] != "greedy":
-        raise UsageError("the scripted expert takes no decoding method: use --method greedy (the default)")
     method = build_run_method(config, config["method"])
     digest = config_hash(config, config["method"], config["checkpoint"])
+    _check_viewer(args.rerun_connect, bool(config["record"]))
 
-    import envs  # the simulator stack loads only once the command line is known to be valid
+    import envs
+    from simpler_scale.results import ResultsStore
     from simpler_scale.runner import plan_episodes
 
-    try:
-        tasks = select_tasks(config["tasks"])
-        specs = plan_episodes(tasks, str(config["episodes"]), config["seeds"], envs.parse_episodes)
-    except ValueError as error:  # UnknownTaskError included
-        raise UsageError(str(error)) from None
-    out = args.out or default_out(config)
-    prepare_run_dir(out, config, digest)
-    _setup_logging(out)
-    return execute(config, method, digest, tasks, specs, out, args.rerun_connect, progress=not args.no_progress)
+    tasks = [envs.get_task(name) for name in config["tasks"]]
+    specs = plan_episodes(tasks, config["episodes"], config["seeds"], envs.parse_episodes)
+    out = run_folder.prepare(args.out or default_out(config))
+    with run_folder.RunLock(out):
+        store = ResultsStore(out)
+        done = store.done_keys()
+        saved = run_folder.check_compatible(out, config, digest, len(done))
+        _setup_logging(out)
+        log.info("invocation: %s %s (pid %d)", _prog(), shlex.join(argv), os.getpid())
+        plan = run_folder.covered_plan(saved, config, envs.parse_episodes, envs.get_task)
+        return execute(config, method, digest, tasks, specs, out, args.rerun_connect, store, plan,
+                       progress=not args.no_progress)
 
 
 def execute(config: dict, method, digest: str, tasks: list, specs: list, out: Path, rerun_connect: str | None,
-            progress: bool = True) -> int:
+            store, plan: dict, progress: bool = True) -> int:
+    """Builds the policy, claims the folder, plays the episodes not yet done; tables are written even when
+    interrupted."""
     import envs
     import policies
     from envs.bridge import maniskill_assets
     from envs.rollout import run_episode
-    from simpler_scale.checkpoints import CheckpointNotFoundError
-    from simpler_scale.results import ResultsStore, summary_markdown
+    from simpler_scale.results import summary_markdown
     from simpler_scale.runner import RunIdentity, run_local
 
     assets = maniskill_assets()  # the folder ManiSkill is imported with, which every make_env of this run uses
     log.info("assets: %s (%s)", assets.path, assets.source)
-    try:
-        policy = policies.load(config["policy"], config["checkpoint"], device=config["device"], dtype=config["dtype"],
-                               **config["policy_options"])
-    except (CheckpointNotFoundError, policies.PolicyOptionError) as error:
-        raise UsageError(str(error)) from None
+    policy = policies.load(config["policy"], config["checkpoint"], device=config["device"], dtype=config["dtype"],
+                           **config["policy_options"])
+    run_folder.claim(out, config, digest, plan)
     identity = RunIdentity(policy=config["policy"], checkpoint=policy.checkpoint, method=config["method"],
                            config_hash=digest, asset_source=assets.source)
-    store = ResultsStore(out)
+    if config["executor"] != "local":
+        log.info("executor %r: %s", config["executor"], {key: config[key] for key in EXECUTION_KEYS})
+    done = store.done_keys()
+    left = sum(spec.key not in done for spec in specs)
+    if not left:
+        log.info("nothing left to run: all %d episodes are already done", len(specs))
     from tqdm import tqdm
+    from tqdm.contrib.logging import logging_redirect_tqdm
 
-    with tqdm(total=len(specs), desc=f"{config['policy']} {config['method']}", unit="ep", disable=not progress,
-              file=sys.stderr) as bar:
-        run_local(specs, tasks={t.name: t for t in tasks},
-                  make_env=lambda task: envs.make_env(task, **config["env"]),
-                  policy=policy, method=method, identity=identity, store=store, run_episode=run_episode,
-                  record=bool(config["record"]), rerun_connect=rerun_connect, progress=bar)
-    print(summary_markdown(store.write_tables()), file=sys.stdout)
-    log.info("results: %s", out)
+    played_before = len(done)
+    try:
+        with logging_redirect_tqdm(loggers=[log]), tqdm(
+                total=left, desc=f"{config['policy']} {config['method']}", unit="ep", file=sys.stderr,
+                disable=not progress or not left) as bar:
+            run_local(specs, tasks={t.name: t for t in tasks},
+                      make_env=lambda task: envs.make_env(task, **config["env"]),
+                      policy=policy, method=method, identity=identity, store=store, run_episode=run_episode,
+                      record=bool(config["record"]), rerun_connect=rerun_connect, progress=bar)
+    except KeyboardInterrupt as interruption:
+        cause = "SIGTERM" if isinstance(interruption, Terminated) else "Ctrl-C (SIGINT)"
+        log.warning("interrupted by %s after %d new episode(s); %d of %d planned are done", cause,
+                    len(store.done_keys()) - played_before, len(store.done_keys() & {s.key for s in specs}),
+                    len(specs))
+        raise
+    finally:
+        if store.path.exists():
+            print(summary_markdown(store.write_tables()), file=sys.stdout)
+            log.info("results: %s", out)
     return 0
 
 
