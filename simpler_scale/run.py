@@ -212,10 +212,10 @@ def execute(config: dict, method, digest: str, tasks: list, specs: list, out: Pa
     from simpler_scale.results import summary_markdown
     from simpler_scale.runner import RunIdentity, run_local
 
-    assets = maniskill_assets()  # the folder ManiSkill is imported with, which every make_env of this run uses
-    log.info("assets: %s (%s)", assets.path, assets.source)
     policy = policies.load(config["policy"], config["checkpoint"], device=config["device"], dtype=config["dtype"],
                            **config["policy_options"])
+    assets = maniskill_assets()  # the folder ManiSkill is imported with, which every make_env of this run uses
+    log.info("assets: %s (%s)", assets.path, assets.source)
     run_folder.claim(out, config, digest, plan)
     identity = RunIdentity(policy=config["policy"], checkpoint=policy.checkpoint, method=config["method"],
                            config_hash=digest, asset_source=assets.source)
