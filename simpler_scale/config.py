@@ -279,6 +279,8 @@ def parse_override(text: str) -> dict[str, Any]:
         value = yaml.safe_load(raw) if raw.strip() else ""
     except yaml.YAMLError:
         value = raw
+    if ":" in raw and isinstance(value, int | float):
+        value = raw.strip()  # YAML 1.1 reads 0:24 as a base-60 number; here it is an episode range
     nested: dict[str, Any] = value
     for part in reversed(key.strip().split(".")):
         nested = {part: nested}
