@@ -123,7 +123,7 @@ def check_compatible(run_dir: Path, config: dict[str, Any], digest: str, finishe
 
 def covered_plan(saved: dict[str, Any] | None, config: dict[str, Any], parse_episodes, get_task) -> dict[str, Any]:
     """The union of the saved plan and this run's: tasks and seeds in first-seen order, episodes as one expression
-    (kept when equal; else the explicit ids, or ``all`` when ids differ between the tasks)."""
+    (kept when equal; else the ids as a range or a list, or ``all`` when ids differ between the tasks)."""
     if saved is None or not all(key in saved for key in PLAN_KEYS):
         return {key: config[key] for key in PLAN_KEYS}
     tasks = list(dict.fromkeys([*saved["tasks"], *config["tasks"]]))
@@ -132,7 +132,8 @@ def covered_plan(saved: dict[str, Any] | None, config: dict[str, Any], parse_epi
         return {"tasks": tasks, "episodes": config["episodes"], "seeds": seeds}
     ids = sorted({episode for plan in (saved, config) for name in plan["tasks"]
                   for episode in parse_episodes(str(plan["episodes"]), get_task(name))})
-    explicit = ",".join(map(str, ids))
+    contiguous = ids == list(range(ids[0], ids[-1] + 1))
+    explicit = f"{ids[0]}:{ids[-1] + 1}" if contiguous else ",".join(map(str, ids))
     try:
         for name in tasks:
             parse_episodes(explicit, get_task(name))

@@ -26,23 +26,24 @@ def run_cli(*args: str, cwd: Path | None = None, timeout: float = 600) -> subpro
 
 @pytest.mark.parametrize(("args", "expected"), [
     (["--policy", "nope"], "invalid choice: 'nope' (choose from 'pi0fast', 'scripted', 'spatialvla')"),
-    (["--policy", "spatialvla", "--method", "beam"], "unknown method 'beam'; choose from greedy, sampling"),
-    (["--policy", "spatialvla", "--tasks", "sponge"], "valid tasks: spoon (PutSpoonOnTableClothInScene-v1), carrot"),
-    (["--policy", "spatialvla", "--tasks", ","], "--tasks names no task"),
-    (["--policy", "spatialvla", "--set", "scale.T00=1"], "valid keys under scale: T0, alpha, kappa, sensitivity"),
-    (["--policy", "spatialvla", "--set", "bogus=1"], "unknown config key 'bogus'"),
-    (["--policy", "spatialvla", "--episodes", "3:1"], "episodes"),
-    (["--policy", "spatialvla", "--seeds", "a,b"], "--seeds takes comma-separated integers"),
-    (["--policy", "scripted", "--method", "scale"], "use --method greedy"),
-    (["--policy", "spatialvla", "--checkpoint", "/no/such/folder"], "does not exist"),
-    (["--policy", "spatialvla", "--device", "tpu"], "not one of cpu, cuda, cuda:N"),
     (["--policy", "pi0fast"], "has no official checkpoint to default to"),
 ])
 def test_user_mistakes_exit_2_with_the_valid_choices(args, expected, tmp_path):
+    """The command itself (a subprocess): argparse's own errors and a config error, never a traceback; the
+    in-process table of bad inputs is tests/test_bad_inputs.py."""
     result = run_cli(*args, "--out", str(tmp_path / "run"), timeout=120)
     assert result.returncode == 2, result.stderr
     assert expected in result.stderr
     assert "Traceback" not in result.stderr
+
+
+def test_console_script_prints_its_own_name():
+    script = Path(sys.executable).with_name("simpler-scale")
+    if not script.exists():
+        pytest.skip(f"the console script is not installed beside {sys.executable}")
+    result = subprocess.run([str(script), "--help"], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stdout.startswith("usage: simpler-scale ")
 
 
 def test_offline_hub_id_error_says_how_to_continue(tmp_path, monkeypatch):
@@ -109,10 +110,11 @@ def test_rerun_resumes_without_duplicates(demo_run, capsys):
     assert (demo_run / "episodes.jsonl").read_text() == before
 
 
-def test_other_configuration_in_the_same_folder_is_refused(demo_run):
+def test_other_configuration_in_the_same_folder_is_refused(demo_run, capsys):
     code = main(["--policy", "spatialvla", "--checkpoint", "tiny", "--method", "greedy", "--tasks", "carrot",
                  "--episodes", "0:2", "--out", str(demo_run), "--no-progress"])
     assert code == 2
+    assert "method: 'scale' → 'greedy'" in capsys.readouterr().err
 
 
 def _rows(path: Path) -> list[dict]:
@@ -139,3 +141,78 @@ def test_kill_9_mid_run_then_resume_runs_every_episode_once(tmp_path):
     rows = _rows(out / "episodes.jsonl")
     assert sorted(r["episode_id"] for r in rows) == [0, 1, 2]
     assert rows[: len(finished)] == finished
+
+
+SCRIPTED_CARROT = ["--policy", "scripted", "--tasks", "carrot", "--out"]
+COMPARED = ["task", "episode_id", "seed", "success", "first_success_step", "any_grasped", "any_consecutive_grasp",
+            "steps", "config_hash"]
+
+
+def _popen(out: Path, *args: str) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", "simpler_scale.run", *SCRIPTED_CARROT, str(out), *args,
+                             "--no-progress"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _wait_for(predicate, process: subprocess.Popen, seconds: float = 300) -> None:
+    deadline = time.monotonic() + seconds
+    while not predicate() and time.monotonic() < deadline and process.poll() is None:
+        time.sleep(0.2)
+    assert predicate(), process.communicate()
+
+
+@pytest.fixture(scope="module")
+def scripted_run(tmp_path_factory):
+    """Two writers into one folder at once: the second is refused naming the first; every episode appears once."""
+    out = tmp_path_factory.mktemp("scripted") / "run"
+    first = _popen(out, "--episodes", "0:2")
+    _wait_for(lambda: (out / "run.log").exists() and "invocation" in (out / "run.log").read_text(), first)
+    second = run_cli(*SCRIPTED_CARROT, str(out), "--episodes", "0:2", "--no-progress", timeout=300)
+    _, stderr = first.communicate(timeout=600)
+    assert first.returncode == 0, stderr
+    return out, second
+
+
+def test_a_second_concurrent_writer_is_refused(scripted_run):
+    out, second = scripted_run
+    assert second.returncode == 2, second.stderr
+    assert "is being written by another run (pid " in second.stderr and " on host " in second.stderr
+    assert "Traceback" not in second.stderr
+    assert sorted(r["episode_id"] for r in _rows(out / "episodes.jsonl")) == [0, 1]
+
+
+def test_a_run_is_reproduced_from_its_own_config(scripted_run, tmp_path):
+    out, _ = scripted_run
+    for source in (["--config", str(out / "config.yaml")], ["--from", str(out)]):
+        copy = tmp_path / source[0].strip("-")
+        assert main([*source, "--out", str(copy), "--no-progress"]) == 0
+        assert pd.read_parquet(copy / "episodes.parquet")[COMPARED].equals(
+            pd.read_parquet(out / "episodes.parquet")[COMPARED])
+
+
+def test_a_resume_with_nothing_left_prints_no_bar_and_keeps_the_covered_plan(scripted_run):
+    out, _ = scripted_run
+    result = run_cli(*SCRIPTED_CARROT, str(out), "--episodes", "0:1", timeout=300)
+    assert result.returncode == 0, result.stderr
+    assert "nothing left to run" in result.stderr and "ep/s" not in result.stderr
+    assert yaml.safe_load((out / "config.yaml").read_text())["episodes"] == "0:2"  # what the folder covers
+    assert (out / "run.log").read_text().count("invocation: ") == 3  # the refused writer logged nothing
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(("signum", "code", "cause"), [(signal.SIGTERM, 143, "SIGTERM"),
+                                                        (signal.SIGINT, 130, "Ctrl-C")])
+def test_a_signal_keeps_finished_episodes_and_writes_the_tables(signum, code, cause, tmp_path):
+    out = tmp_path / "run"
+    process = _popen(out, "--episodes", "0:3")
+    _wait_for(lambda: len(_rows(out / "episodes.jsonl")) >= 1, process)
+    process.send_signal(signum)
+    _, stderr = process.communicate(timeout=300)
+    assert process.returncode == code, stderr
+    assert "Traceback" not in stderr
+    finished = _rows(out / "episodes.jsonl")
+    assert 1 <= len(finished) < 3
+    assert len(pd.read_parquet(out / "episodes.parquet")) == len(finished)
+    assert (out / "summary.md").exists()
+    assert f"interrupted by {cause}" in (out / "run.log").read_text()
+    assert main([*SCRIPTED_CARROT, str(out), "--episodes", "0:3", "--no-progress"]) == 0
+    assert sorted(r["episode_id"] for r in _rows(out / "episodes.jsonl")) == [0, 1, 2]

@@ -55,7 +55,9 @@ def test_covered_plan_is_the_union_of_every_invocation():
         "tasks": ["carrot"], "episodes": "0:3", "seeds": [0]}
     narrower = _config("tasks=carrot", "episodes=0:1", "seeds=1")
     assert covered_plan(first, narrower, envs.parse_episodes, envs.get_task) == {
-        "tasks": ["carrot"], "episodes": "0,1,2", "seeds": [0, 1]}
+        "tasks": ["carrot"], "episodes": "0:3", "seeds": [0, 1]}
+    apart = _config("tasks=carrot", "episodes=5")
+    assert covered_plan(first, apart, envs.parse_episodes, envs.get_task)["episodes"] == "0,1,2,5"
     eggplant = _config("tasks=eggplant", "episodes=40:42")
     assert covered_plan(first, eggplant, envs.parse_episodes, envs.get_task) == {
         "tasks": ["carrot", "eggplant"], "episodes": "all", "seeds": [0]}
