@@ -195,7 +195,7 @@ def test_a_resume_with_nothing_left_prints_no_bar_and_keeps_the_covered_plan(scr
     assert result.returncode == 0, result.stderr
     assert "nothing left to run" in result.stderr and "ep/s" not in result.stderr
     assert yaml.safe_load((out / "config.yaml").read_text())["episodes"] == "0:2"  # what the folder covers
-    assert (out / "run.log").read_text().count("invocation: ") == 3  # the refused writer logged nothing
+    assert (out / "run.log").read_text().count("invocation: ") == 2  # the refused writer logged nothing
 
 
 @pytest.mark.slow
