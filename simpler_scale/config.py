@@ -12,7 +12,6 @@ from __future__ import annotations
 import copy
 import hashlib
 import json
-import re
 from collections.abc import Mapping
 from importlib import resources
 from pathlib import Path
@@ -32,7 +31,7 @@ EXECUTION_KEYS = ("batch_size", "executor", "workers", "ray_address")
 RUN_RECORD_KEYS = ("config_hash",)
 """Keys a run folder's ``config.yaml`` adds; accepted (and ignored) in ``--config`` so a run can be fed back."""
 
-DEVICE_PATTERN = re.compile(r"cpu|cuda(:\d+)?")
+DEVICE_PATTERN = r"^(cpu|cuda(:\d+)?)$"
 ENV_BACKENDS = ("cpu", "gpu", "cuda")
 
 
@@ -107,7 +106,7 @@ class RunConfig(_Section):
     tasks: list[str] = _field("comma-separated task names or env ids, each once, or 'all'")
     episodes: str = _field("'start:stop', 'a,b,c' or 'all'")
     seeds: list[Integer] = _field("unique integers >= 0, e.g. 0 or 0,1,2")
-    device: str = _field("cpu, cuda or cuda:N", pattern=DEVICE_PATTERN.pattern)
+    device: str = _field("cpu, cuda or cuda:N", pattern=DEVICE_PATTERN)
     dtype: Literal["float32", "bfloat16", "float16"] | None = _field("float32, bfloat16, float16 or null")
     record: bool = _field("true or false")
     env: EnvSettings

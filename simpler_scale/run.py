@@ -95,6 +95,9 @@ def _cuda_check(config: dict) -> None:
 
         if not torch.cuda.is_available():
             raise UsageError(f"{needs[0]}: CUDA is not available on this machine; use cpu")
+        index = str(config["device"]).partition(":")[2]
+        if index and int(index) >= torch.cuda.device_count():
+            raise UsageError(f"{needs[0]}: this machine has {torch.cuda.device_count()} CUDA device(s)")
 
 
 def build_config(args: argparse.Namespace) -> dict:

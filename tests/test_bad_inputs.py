@@ -57,6 +57,7 @@ CASES = [
     ("episode-range-empty", [*SCRIPTED[:4], "--episodes", "3:1"], None, "episode list '3:1' selects no episodes"),
     ("episode-out-of-range", [*SCRIPTED[:4], "--episodes", "30"], None, "are outside 0..23 for task 'carrot'"),
     ("device", [*SCRIPTED, "--device", "tpu"], None, "device = 'tpu': must be cpu, cuda or cuda:N"),
+    ("device-suffix", [*SCRIPTED, "--device", "cuda:1x"], None, "device = 'cuda:1x': must be cpu, cuda or cuda:N"),
     ("dtype", [*SCRIPTED, "--dtype", "fp8"], None, "dtype = 'fp8': must be float32, bfloat16, float16 or null"),
     ("batch-size-0", [*SCRIPTED, "--batch-size", "0"], None, "batch_size = '0': must be an integer >= 1"),
     ("workers-text", [*SCRIPTED, "--workers", "many"], None, "workers = 'many': must be an integer >= 1"),
