@@ -21,7 +21,6 @@ from pathlib import Path
 
 from simpler_scale import run_folder
 from simpler_scale.config import (
-    EXECUTION_KEYS,
     ConfigError,
     available_policies,
     build_run_method,
@@ -212,6 +211,9 @@ def execute(config: dict, method, digest: str, tasks: list, specs: list, out: Pa
     import policies
     from envs.bridge import maniskill_assets
     from envs.rollout import run_episode
+    from tqdm import tqdm
+    from tqdm.contrib.logging import logging_redirect_tqdm
+
     from simpler_scale.results import summary_markdown
     from simpler_scale.runner import RunIdentity, run_local
 
@@ -222,20 +224,17 @@ def execute(config: dict, method, digest: str, tasks: list, specs: list, out: Pa
     run_folder.claim(out, config, digest, plan)
     identity = RunIdentity(policy=config["policy"], checkpoint=policy.checkpoint, method=config["method"],
                            config_hash=digest, asset_source=assets.source)
-    if config["executor"] != "local":
-        log.info("executor %r: %s", config["executor"], {key: config[key] for key in EXECUTION_KEYS})
+    if config["executor"] != "local":  # the Ray executor (branch scale-out) dispatches here
+        log.warning("executor %r is not available in this build; running locally", config["executor"])
     done = store.done_keys()
     left = sum(spec.key not in done for spec in specs)
-    if not left:
-        log.info("nothing left to run: all %d episodes are already done", len(specs))
-    from tqdm import tqdm
-    from tqdm.contrib.logging import logging_redirect_tqdm
-
-    played_before = len(done)
     try:
-        with logging_redirect_tqdm(loggers=[log]), tqdm(
+        if not left:
+            log.info("nothing left to run: all %d episodes are already done", len(specs))
+            return 0
+        with logging_redirect_tqdm(loggers=[log]), tqdm(  # log lines are written above the bar, not glued to it
                 total=left, desc=f"{config['policy']} {config['method']}", unit="ep", file=sys.stderr,
-                disable=not progress or not left) as bar:
+                disable=not progress) as bar:
             run_local(specs, tasks={t.name: t for t in tasks},
                       make_env=lambda task: envs.make_env(task, **config["env"]),
                       policy=policy, method=method, identity=identity, store=store, run_episode=run_episode,
@@ -243,7 +242,7 @@ def execute(config: dict, method, digest: str, tasks: list, specs: list, out: Pa
     except KeyboardInterrupt as interruption:
         cause = "SIGTERM" if isinstance(interruption, Terminated) else "Ctrl-C (SIGINT)"
         log.warning("interrupted by %s after %d new episode(s); %d of %d planned are done", cause,
-                    len(store.done_keys()) - played_before, len(store.done_keys() & {s.key for s in specs}),
+                    len(store.done_keys()) - len(done), len(store.done_keys() & {s.key for s in specs}),
                     len(specs))
         raise
     finally:
