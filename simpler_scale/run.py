@@ -207,13 +207,13 @@ def execute(config: dict, method, digest: str, tasks: list, specs: list, out: Pa
             store, plan: dict, progress: bool = True) -> int:
     """Builds the policy, claims the folder, plays the episodes not yet done; tables are written even when
     interrupted."""
+    from tqdm import tqdm
+    from tqdm.contrib.logging import logging_redirect_tqdm
+
     import envs
     import policies
     from envs.bridge import maniskill_assets
     from envs.rollout import run_episode
-    from tqdm import tqdm
-    from tqdm.contrib.logging import logging_redirect_tqdm
-
     from simpler_scale.results import summary_markdown
     from simpler_scale.runner import RunIdentity, run_local
 
