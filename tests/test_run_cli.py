@@ -216,3 +216,20 @@ def test_a_signal_keeps_finished_episodes_and_writes_the_tables(signum, code, ca
     assert f"interrupted by {cause}" in (out / "run.log").read_text()
     assert main([*SCRIPTED_CARROT, str(out), "--episodes", "0:3", "--no-progress"]) == 0
     assert sorted(r["episode_id"] for r in _rows(out / "episodes.jsonl")) == [0, 1, 2]
+
+
+def test_a_failed_command_never_blocks_the_corrected_one(tmp_path, capsys):
+    """A checkpoint that cannot be loaded fails before the claim; a claim with no finished episode is taken anew."""
+    from simpler_scale.config import resolve
+    from simpler_scale.run_folder import claim
+
+    out = tmp_path / "run"
+    assert main(["--policy", "spatialvla", "--checkpoint", str(tmp_path / "missing"), "--tasks", "carrot",
+                 "--out", str(out), "--no-progress"]) == 2
+    assert not (out / "config.yaml").exists()
+    stale = resolve("scripted", overrides=["scale.alpha=0.5"])
+    claim(out, stale, "stale-hash", {"tasks": ["cube"], "episodes": "0:1", "seeds": [0]})
+    assert main([*SCRIPTED_CARROT, str(out), "--episodes", "0", "--no-progress"]) == 0
+    saved = yaml.safe_load((out / "config.yaml").read_text())
+    assert saved["scale"]["alpha"] == 0.8 and saved["tasks"] == ["carrot"] and saved["config_hash"] != "stale-hash"
+    assert [r["episode_id"] for r in _rows(out / "episodes.jsonl")] == [0]
