@@ -172,11 +172,13 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _loading_errors() -> tuple[type[Exception], ...]:
-    """What loading a policy raises for a user's mistake (a bad checkpoint folder, an unknown policy option)."""
+    """What loading a policy or the assets raises for a user's mistake (a bad checkpoint folder, an unknown policy
+    option, an MS_ASSET_DIR without the assets)."""
     import policies
+    from envs.assets import AssetsNotFoundError
     from simpler_scale.checkpoints import CheckpointError
 
-    return CheckpointError, policies.PolicyOptionError
+    return CheckpointError, policies.PolicyOptionError, AssetsNotFoundError
 
 
 def _run(args: argparse.Namespace, argv: list[str]) -> int:
@@ -220,7 +222,7 @@ def execute(config: dict, method, digest: str, tasks: list, specs: list, out: Pa
     policy = policies.load(config["policy"], config["checkpoint"], device=config["device"], dtype=config["dtype"],
                            **config["policy_options"])
     assets = maniskill_assets()  # the folder ManiSkill is imported with, which every make_env of this run uses
-    log.info("assets: %s (%s)", assets.path, assets.source)
+    log.info("assets: %s", assets.source)
     run_folder.claim(out, config, digest, plan)
     identity = RunIdentity(policy=config["policy"], checkpoint=policy.checkpoint, method=config["method"],
                            config_hash=digest, asset_source=assets.source)

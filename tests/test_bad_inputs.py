@@ -89,10 +89,10 @@ CASES = [
                  marks=pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")),
     pytest.param("cuda-device", [*SCRIPTED, "--device", "cuda"], None, "device = 'cuda': CUDA is not available",
                  id="cuda-device", marks=pytest.mark.skipif(torch.cuda.is_available(), reason="this machine has CUDA")),
-    pytest.param("checkpoint-empty-folder", [*SPATIALVLA, "--checkpoint", "{tmp}/empty"], None, "has no config.json",
+    pytest.param("checkpoint-empty-folder", [*SPATIALVLA, "--checkpoint", "{tmp}/empty"], None, "is empty",
                  id="checkpoint-empty-folder", marks=needs_checkpoint_errors),
     pytest.param("pi0fast-given-spatialvla", ["--policy", "pi0fast", "--tasks", "carrot", "--checkpoint",
-                                              "{spatialvla}"], None, "spatial_embed_tokens.weight",
+                                              "{spatialvla}"], None, "use --policy spatialvla",
                  id="pi0fast-given-spatialvla", marks=needs_checkpoint_errors),
 ]
 

@@ -340,3 +340,16 @@ def test_maniskill_warnings_go_through_logging_without_colours_and_harmless_ones
         maniskill_log.warning("something ManiSkill wants the user to know")
     assert [r.getMessage() for r in caplog.records] == ["something ManiSkill wants the user to know"]
     assert "\x1b[" not in caplog.text
+
+
+@pytest.mark.sim
+def test_the_cli_refuses_an_explicit_asset_dir_without_the_assets(tmp_path):
+    (tmp_path / "empty").mkdir()
+    result = subprocess.run([sys.executable, "-m", "simpler_scale.run", "--policy", "scripted", "--tasks", "carrot",
+                             "--episodes", "0", "--out", str(tmp_path / "run"), "--no-progress"],
+                            env={**os.environ, "MS_ASSET_DIR": str(tmp_path / "empty")}, capture_output=True,
+                            text=True, timeout=300)
+    assert result.returncode == 2, result.stderr
+    errors = [line for line in result.stderr.splitlines() if line.startswith("error: ")]
+    assert len(errors) == 1 and f"MS_ASSET_DIR={tmp_path / 'empty'} lacks" in errors[0], result.stderr
+    assert "Traceback" not in result.stderr
