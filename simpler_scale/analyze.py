@@ -199,7 +199,8 @@ def report_markdown(comparison: pd.DataFrame, aurocs: pd.DataFrame, bins: pd.Dat
     for _, row in comparison.iterrows():
         lines.append(f"| {row.run} | {row.policy} | {row.checkpoint} | {row.method} | {row.episodes} | "
                      f"{100 * row.success_rate:.1f} | {_number(row.u_mean)} | {_number(row.gamma_mean)} | "
-                     f"{_number(row.p_max_mean)} | " + " | ".join(_number(row[f"auroc_{p}"]) for p in PREDICTORS)
+                     f"{_number(row.p_max_mean)} | " + " | ".join(
+                         _number(row[f"auroc_{p}"]) or "undefined" for p in PREDICTORS)
                      + " |")
     lines += ["", f"## AUROC for failure (95 % stratified bootstrap CI, {resamples} resamples)", "",
               "| run | task | episodes | failures | " + " | ".join(PREDICTORS) + " |", "|" + "---|" * 7]
@@ -304,7 +305,8 @@ def analyze(run_dirs: list[Path], out: Path | None = None, *, resamples: int = 1
     try:
         out.mkdir(parents=True, exist_ok=True)
         (out / "analysis.md").write_text(report + "\n")
-        tables[["section", *[c for c in tables.columns if c != "section"]]].to_csv(out / "analysis.csv", index=False)
+        tables = tables[["section", *[c for c in tables.columns if c != "section"]]].convert_dtypes()
+        tables.to_csv(out / "analysis.csv", index=False)
         plot_figures(runs, aurocs, bins, series, out)
     except OSError as error:
         raise AnalyzeError(f"cannot write the analysis to {out}: {error.strerror or error}") from error

@@ -43,6 +43,7 @@ class TokenTrace:
     u: float  # self-uncertainty over the position's slice
     tau: float | None  # sampling temperature; None when the token was taken greedily
     active: bool  # inside ``sampled_positions``: counted in the step uncertainty
+    p_max: float  # top-1 probability over the position's slice
 
 
 @dataclass
@@ -117,7 +118,8 @@ class DecodingMethod:
                 token = int(vocab.to_vocab_id(index))
             else:
                 token = int(logits.argmax())
-            trace.tokens.append(TokenTrace(position, vocab.factor, token, float(u), tau, active))
+            p_max = float(torch.softmax(restricted.double(), -1).max())
+            trace.tokens.append(TokenTrace(position, vocab.factor, token, float(u), tau, active, p_max))
             return token
 
         return choose

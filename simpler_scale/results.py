@@ -39,7 +39,7 @@ SUMMARY_CSV = "summary.csv"
 
 ROW_COLUMNS = (
     "policy", "checkpoint", "method", "config_hash", "task", "episode_id", "seed", "success", "first_success_step",
-    "any_grasped", "any_consecutive_grasp", "steps", "u_mean", "u_max", "gamma_mean", "decode_failures",
+    "any_grasped", "any_consecutive_grasp", "steps", "u_mean", "u_max", "gamma_mean", "p_max_mean", "decode_failures",
     "sim_seconds", "policy_seconds", "record_seconds", "asset_source", "finished_at",
 )
 GROUP_COLUMNS = ("policy", "checkpoint", "method")

@@ -180,6 +180,7 @@ def execute(config: dict, method, digest: str, tasks: list, specs: list, out: Pa
     from simpler_scale.checkpoints import CheckpointNotFoundError
     from simpler_scale.results import ResultsStore, summary_markdown
     from simpler_scale.runner import EpisodeWorker, RunIdentity, policy_settings, run_local
+    from simpler_scale.steps import StepsStore
 
     assets = maniskill_assets()  # the folder ManiSkill is imported with, which every make_env of this run uses
     log.info("assets: %s (%s)", assets.path, assets.source)
@@ -190,13 +191,15 @@ def execute(config: dict, method, digest: str, tasks: list, specs: list, out: Pa
     identity = RunIdentity(policy=config["policy"], checkpoint=worker.policy.checkpoint, method=config["method"],
                            config_hash=digest, asset_source=assets.source)
     store = ResultsStore(out)
+    steps_store = StepsStore(out, store.done_keys())
     from tqdm import tqdm
 
     with tqdm(total=len(specs), desc=f"{config['policy']} {config['method']}", unit="ep", disable=not progress,
               file=sys.stderr) as bar:
         try:
             run_local(specs, worker=worker, config=config, identity=identity, store=store,
-                      record=bool(config["record"]), rerun_connect=rerun_connect, progress=bar)
+                      record=bool(config["record"]), rerun_connect=rerun_connect, progress=bar,
+                      on_result=lambda result: steps_store.write(result.row, result.steps))
         finally:
             worker.close()
     print(summary_markdown(store.write_tables()), file=sys.stdout)

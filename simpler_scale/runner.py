@@ -24,6 +24,7 @@ from simpler_scale.attention import AttentionMapCapture
 from simpler_scale.methods import StepTrace
 from simpler_scale.recording import EpisodeRecorder
 from simpler_scale.results import ResultsStore
+from simpler_scale.steps import p_max_mean
 
 log = logging.getLogger("simpler_scale")
 
@@ -127,6 +128,7 @@ class _Episode:
             "u_mean": float(np.mean(us)) if us else None,
             "u_max": float(np.max(us)) if us else None,
             "gamma_mean": float(np.mean([t.gamma for t in traces])) if traces else None,
+            "p_max_mean": p_max_mean(traces),
             "model_calls": len(traces),
             "decode_failures": decode_failures - self.decode_failures_before,
             "sim_seconds": sim_seconds,

@@ -31,10 +31,10 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from simpler_scale.methods import StepTrace
 from simpler_scale.types import ACTION_COMPONENTS
 
-if TYPE_CHECKING:
+if TYPE_CHECKING:  # for annotations only: the analysis reads the table without importing torch
+    from simpler_scale.methods import StepTrace
     from simpler_scale.runner import StepRecord
 
 STEPS_FOLDER = "steps.parquet"

@@ -81,7 +81,7 @@ def sleep_stepper(step_ms: float, seed: int = 0) -> tuple[Callable[[], np.ndarra
 def step_trace(rng: np.random.Generator) -> StepTrace:
     """A SpatialVLA-sized decision: 4 actions × (translation, rotation, gripper), the first 3 positions sampled."""
     tokens = [TokenTrace(k, FACTORS[k % 3], int(rng.integers(1000)), float(rng.random()),
-                         float(rng.random()) if k < 3 else None, k < 3) for k in range(12)]
+                         float(rng.random()) if k < 3 else None, k < 3, float(rng.random())) for k in range(12)]
     return StepTrace(gamma=float(rng.uniform(0.5, 2)), tokens=tokens, u=float(rng.random()),
                      ema=float(rng.random()), delta=float(rng.normal()))
 
