@@ -146,7 +146,10 @@ def pmax_bins(run: Run, max_bins: int = 10, min_per_bin: int = 10) -> pd.DataFra
                                      "success_rate", "ci_low", "ci_high"])
     count = max(1, min(max_bins, len(episodes) // min_per_bin))
     p_max = episodes["p_max_mean"]
-    bins = pd.qcut(p_max, count, labels=False, duplicates="drop") if count > 1 else pd.Series(0, index=p_max.index)
+    if p_max.nunique() > 1:
+        bins = pd.qcut(p_max, count, labels=False, duplicates="drop")
+    else:  # one value: no quantile edges to cut at
+        bins = pd.Series(0, index=p_max.index)
     rows = []
     for number, members in episodes.groupby(bins, sort=True):
         successes, n = int(members["success"].sum()), len(members)
@@ -177,7 +180,7 @@ def comparison_row(run: Run, aurocs: pd.DataFrame) -> dict:
     row = {"run": run.label, **{c: episodes[c].iloc[0] for c in GROUP_COLUMNS}, "episodes": len(episodes),
            "success_rate": float(episodes["success"].mean()), "u_mean": episodes["u_mean"].mean(),
            "gamma_mean": episodes["gamma_mean"].mean(), "p_max_mean": episodes["p_max_mean"].mean()}
-    overall = aurocs[aurocs["task"] == ALL_TASKS].set_index("predictor")
+    overall = aurocs[(aurocs["run"] == run.label) & (aurocs["task"] == ALL_TASKS)].set_index("predictor")
     for predictor in PREDICTORS:
         row[f"auroc_{predictor}"] = overall.loc[predictor, "auroc"]
     return row
@@ -231,8 +234,9 @@ def plot_figures(runs: list[Run], aurocs: pd.DataFrame, bins: pd.DataFrame, seri
     for index, (label, group) in enumerate(bins.groupby("run", sort=False)):
         centre = (group["p_max_low"] + group["p_max_high"]) / 2
         rate = 100 * group["success_rate"]
-        axis.errorbar(centre, rate, yerr=[rate - 100 * group["ci_low"], 100 * group["ci_high"] - rate], capsize=3,
-                      marker="o", color=f"C{index}", label=label)
+        error = [(rate - 100 * group["ci_low"]).clip(lower=0),  # Wilson bounds at 0 % / 100 % carry rounding error
+                 (100 * group["ci_high"] - rate).clip(lower=0)]
+        axis.errorbar(centre, rate, yerr=error, capsize=3, marker="o", color=f"C{index}", label=label)
     axis.set(xlabel="episode-average p_max (quantile bin centre)", ylabel="success rate (%), Wilson 95 % CI",
              ylim=(0, 100), title="success rate by episode-average p_max")
     if len(bins):
@@ -247,7 +251,9 @@ def plot_figures(runs: list[Run], aurocs: pd.DataFrame, bins: pd.DataFrame, seri
     for index, run in enumerate(runs):
         rows = overall[overall["run"] == run.label].set_index("predictor").reindex(list(PREDICTORS))
         positions = [p + (index - (len(runs) - 1) / 2) * width for p in range(len(PREDICTORS))]
-        error = [(rows["auroc"] - rows["ci_low"]).fillna(0), (rows["ci_high"] - rows["auroc"]).fillna(0)]
+        # a percentile interval need not contain the estimate; matplotlib takes only non-negative error lengths
+        error = [(rows["auroc"] - rows["ci_low"]).fillna(0).clip(lower=0),
+                 (rows["ci_high"] - rows["auroc"]).fillna(0).clip(lower=0)]
         axis.bar(positions, rows["auroc"].fillna(0), width, yerr=error, capsize=3, label=run.label, color=f"C{index}")
     axis.axhline(0.5, color="black", linewidth=0.8, linestyle="--")
     axis.set_xticks(range(len(PREDICTORS)), PREDICTORS)
