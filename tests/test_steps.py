@@ -20,7 +20,7 @@ from simpler_scale.config import build_run_method, resolve
 from simpler_scale.methods import StepTrace, TokenTrace, build_method
 from simpler_scale.results import ResultsStore
 from simpler_scale.runner import StepRecord
-from simpler_scale.steps import STEPS_FOLDER, STEPS_SCHEMA, StepsStore, p_max_mean, part_name, read_steps
+from simpler_scale.steps import STEPS_FOLDER, STEPS_SCHEMA, TOKEN_COLUMNS, StepsStore, p_max_mean, part_name, read_steps
 from simpler_scale.vocab import VocabSlice
 from tests.test_methods_on_policies import observations
 
@@ -199,3 +199,33 @@ def test_kill_9_at_any_moment_leaves_a_readable_table_and_resume_gives_each_step
     assert len(frame) == episodes * steps
     assert (frame.groupby("episode_id")["step"].apply(list) == [list(range(steps))] * episodes).all()
     assert kills >= 3, "the writer finished before it could be interrupted enough times"
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_the_steps_of_an_episode_do_not_depend_on_the_batch_size(tmp_path):
+    """Tiny SpatialVLA with SCALE on two carrot episodes, played in one batch of 2 and one at a time."""
+    from simpler_scale.runner import EpisodeSpec, EpisodeWorker, RunIdentity, policy_settings
+
+    config = {**resolve("spatialvla"), "checkpoint": "tiny", "method": "scale"}
+    identity = RunIdentity(policy="spatialvla", checkpoint="tiny", method="scale", config_hash="test",
+                           asset_source="test")
+    specs = [EpisodeSpec("carrot", 0, 0), EpisodeSpec("carrot", 1, 0)]
+    tables = {}
+    for batch_size in (2, 1):
+        worker = EpisodeWorker(policy_settings(config), config["env"], batch_size=batch_size)
+        try:
+            results = [r for start in range(0, 2, batch_size) for r in worker.play(
+                specs[start:start + batch_size], config=config, identity=identity, run_dir=None, record=False)]
+        finally:
+            worker.close()
+        store = StepsStore(tmp_path / f"b{batch_size}", done=[])
+        for result in results:
+            store.write(result.row, result.steps)
+            assert p_max_mean(s.trace for s in result.steps) == result.row["p_max_mean"]
+        tables[batch_size] = read_steps(tmp_path / f"b{batch_size}")
+    assert len(tables[1]) == 120 and tables[1]["model_call"].all()
+    tokens = {b: table.explode(list(TOKEN_COLUMNS), ignore_index=True).infer_objects() for b, table in tables.items()}
+    assert tokens[2]["token_id"].tolist() == tokens[1]["token_id"].tolist()  # the same decisions, token by token
+    # a batched forward pass is not bitwise equal to B single ones: its float32 sums may differ in the last digits
+    pd.testing.assert_frame_equal(tokens[2], tokens[1], check_exact=False, rtol=1e-5, atol=1e-4)
