@@ -128,9 +128,8 @@ def auroc_table(run: Run, resamples: int, seed: int) -> pd.DataFrame:
             valid = episodes[episodes[predictor].notna()]
             failed = ~valid["success"]
             values = valid[predictor].to_numpy()
-            estimate = auroc(values, failed.to_numpy()) if len(valid) else math.nan
-            low, high = bootstrap_interval(values, failed.to_numpy(), resamples, seed) if len(valid) else (
-                math.nan, math.nan)
+            estimate = auroc(values, failed.to_numpy())
+            low, high = bootstrap_interval(values, failed.to_numpy(), resamples, seed)
             rows.append({"run": run.label, "task": task, "predictor": predictor, "episodes": len(valid),
                          "failures": int(failed.sum()), "auroc": estimate, "ci_low": low, "ci_high": high,
                          "note": _undefined_reason(valid[predictor], failed)})

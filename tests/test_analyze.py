@@ -25,20 +25,21 @@ def make_run(run_dir: Path, episodes: list[dict], method: str = "scale") -> Path
     """A run folder as the driver writes it: per episode its steps part, then its row; then the Parquet tables.
 
     Each episode dict gives ``success`` and ``p_max`` (every active token's top probability), optionally ``u``
-    (the step uncertainty at every step) and ``task``."""
+    (the step uncertainty at every call), ``task`` and ``call_every`` (a model call every k-th step, default 1;
+    0: never, as the scripted expert)."""
     results, steps = ResultsStore(run_dir), StepsStore(run_dir, done=[])
     for episode_id, episode in enumerate(episodes):
-        u = episode.get("u", 1.0 - episode["p_max"])
+        u, call_every = episode.get("u", 1.0 - episode["p_max"]), episode.get("call_every", 1)
         keys = {"policy": "spatialvla", "checkpoint": "tiny", "method": method,
                 "task": episode.get("task", "carrot"), "episode_id": episode_id, "seed": 0}
         trace = StepTrace(gamma=1.5, tokens=[TokenTrace(position=0, factor="translation", token_id=1, u=u, tau=0.3,
                                                         active=True, p_max=episode["p_max"])], u=u, ema=u, delta=0.0)
-        records = [StepRecord(t, trace, np.zeros(7), {
+        records = [StepRecord(t, trace if call_every and t % call_every == 0 else None, np.zeros(7), {
             "success": episode["success"] and t == STEPS - 1, "src_on_target": False, "is_src_obj_grasped": False,
             "consecutive_grasp": False, "grasping": False, "elapsed_steps": t + 1}) for t in range(STEPS)]
         steps.write(keys, records)
-        results.append({**dict.fromkeys(ROW_COLUMNS), **keys, "success": episode["success"], "u_mean": u, "u_max": u,
-                        "gamma_mean": 1.5, "p_max_mean": episode["p_max"]})
+        called = {"u_mean": u, "u_max": u, "gamma_mean": 1.5, "p_max_mean": episode["p_max"]} if call_every else {}
+        results.append({**dict.fromkeys(ROW_COLUMNS), **keys, "success": episode["success"], **called})
     results.write_tables()
     return run_dir
 
@@ -93,6 +94,23 @@ def test_over_time_averages_u_and_gamma_per_step_by_outcome(tmp_path):
     failure_u = series[(series["series"] == "u") & (series["outcome"] == "failure")]
     assert (failure_u["mean"] == 7.0).all() and (failure_u["band_low"] == 7.0).all()  # one episode: no band
     assert (series.loc[series["series"] == "gamma", "mean"] == 1.5).all()
+
+
+def test_steps_without_a_model_call_are_left_out_of_their_steps_mean(tmp_path):
+    run = load_run(make_run(tmp_path / "run", [{"success": True, "p_max": 0.5, "u": 2.0, "call_every": 2},
+                                               {"success": True, "p_max": 0.5, "u": 4.0, "call_every": 1}]))
+    series = over_time(run)
+    u = series[series["series"] == "u"].set_index("step")
+    assert u["mean"].tolist() == [3.0, 4.0, 3.0, 4.0] and u["episodes"].tolist() == [2, 1, 2, 1]
+
+
+def test_a_run_without_uncertainties_is_analysed_with_undefined_aurocs(tmp_path):
+    scripted = make_run(tmp_path / "scripted", [{"success": i < 2, "p_max": 0.5, "call_every": 0} for i in range(4)])
+    analysis = analyze([scripted], resamples=50)
+    assert (analysis.aurocs["note"] == "undefined: no predictor values").all()
+    assert analysis.bins.empty and analysis.over_time.empty
+    assert "(no episode has p_max values)" in analysis.report
+    assert analysis.comparison["success_rate"].tolist() == [0.5]
 
 
 def test_analyze_writes_the_report_tables_and_figures_and_compares_methods(tmp_path, capsys):
