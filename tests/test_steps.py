@@ -229,3 +229,30 @@ def test_the_steps_of_an_episode_do_not_depend_on_the_batch_size(tmp_path):
     assert tokens[2]["token_id"].tolist() == tokens[1]["token_id"].tolist()  # the same decisions, token by token
     # a batched forward pass is not bitwise equal to B single ones: its float32 sums may differ in the last digits
     pd.testing.assert_frame_equal(tokens[2], tokens[1], check_exact=False, rtol=1e-5, atol=1e-4)
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_a_real_run_killed_mid_way_resumes_with_every_step_once(tmp_path):
+    """The scripted expert on cube episodes 0-2: kill -9 after the first episode, resume, read the table."""
+    out = tmp_path / "run"
+    args = [sys.executable, "-m", "simpler_scale.run", "--policy", "scripted", "--tasks", "cube", "--episodes", "0:3",
+            "--out", str(out), "--no-progress"]
+    process = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.monotonic() + 300
+    while not ResultsStore(out).rows() and time.monotonic() < deadline and process.poll() is None:
+        time.sleep(0.2)
+    os.killpg(process.pid, signal.SIGKILL)
+    process.wait()
+    assert 1 <= len(ResultsStore(out).rows()) < 3
+    pd.read_parquet(out / STEPS_FOLDER)  # readable right after the kill
+    result = subprocess.run(args, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr
+    frame = pd.read_parquet(out / STEPS_FOLDER)
+    assert len(frame) == 3 * 60 and not frame.duplicated(["task", "episode_id", "seed", "step"]).any()
+    assert sorted(p.name for p in (out / STEPS_FOLDER).iterdir()) == [part_name("cube", e, 0) for e in range(3)]
+    assert not frame["model_call"].any() and frame[["u", "gamma", "token_u"]].isna().all().all()
+    assert all(pq.read_schema(p).equals(STEPS_SCHEMA) for p in (out / STEPS_FOLDER).iterdir())
+    episodes = pd.read_parquet(out / "episodes.parquet")
+    last = frame[frame["step"] == 59].set_index("episode_id")["success"]
+    assert (episodes.set_index("episode_id")["success"] == last).all() and episodes["p_max_mean"].isna().all()
