@@ -44,7 +44,7 @@ COLUMN_TYPES: dict[str, pa.DataType] = {
     "task": pa.string(), "episode_id": pa.int64(), "seed": pa.int64(), "success": pa.bool_(),
     "first_success_step": pa.int64(), "any_grasped": pa.bool_(), "any_consecutive_grasp": pa.bool_(),
     "steps": pa.int64(), "model_calls": pa.int64(), "u_mean": pa.float64(), "u_max": pa.float64(),
-    "gamma_mean": pa.float64(), "decode_failures": pa.int64(), "sim_seconds": pa.float64(),
+    "gamma_mean": pa.float64(), "p_max_mean": pa.float64(), "decode_failures": pa.int64(), "sim_seconds": pa.float64(),
     "policy_seconds": pa.float64(), "record_seconds": pa.float64(), "asset_source": pa.string(),
     "finished_at": pa.string(),
 }

@@ -215,6 +215,7 @@ def execute(config: dict, method, digest: str, tasks: list, specs: list, out: Pa
     from envs.bridge import maniskill_assets
     from simpler_scale.results import summary_markdown
     from simpler_scale.runner import EpisodeWorker, RunIdentity, policy_settings, run_local
+    from simpler_scale.steps import StepsStore
 
     worker = EpisodeWorker(policy_settings(config), config["env"], config["batch_size"])
     assets = maniskill_assets()  # the folder ManiSkill is imported with, which every make_env of this run uses
@@ -225,6 +226,7 @@ def execute(config: dict, method, digest: str, tasks: list, specs: list, out: Pa
     if config["executor"] != "local":  # the Ray executor (branch scale-out) dispatches here
         log.warning("executor %r is not available in this build; running locally", config["executor"])
     done = store.done_keys()
+    steps_store = StepsStore(out, done)
     left = sum(spec.key not in done for spec in specs)
     try:
         if not left:
@@ -234,7 +236,8 @@ def execute(config: dict, method, digest: str, tasks: list, specs: list, out: Pa
                 total=left, desc=f"{config['policy']} {config['method']}", unit="ep", file=sys.stderr,
                 disable=not progress) as bar:
             run_local(specs, worker=worker, config=config, identity=identity, store=store,
-                      record=bool(config["record"]), rerun_connect=rerun_connect, progress=bar)
+                      record=bool(config["record"]), rerun_connect=rerun_connect, progress=bar,
+                      on_result=lambda result: steps_store.write(result.row, result.steps))
     except KeyboardInterrupt as interruption:
         cause = "SIGTERM" if isinstance(interruption, Terminated) else "Ctrl-C (SIGINT)"
         log.warning("interrupted by %s after %d new episode(s); %d of %d planned are done", cause,
