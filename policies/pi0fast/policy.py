@@ -202,7 +202,8 @@ class Pi0FastPolicy:
 
 def load(checkpoint: str | None = DEFAULT_CHECKPOINT, device: str = "cpu", dtype: str | torch.dtype | None = None,
          *, execute_steps: int = 4, **settings) -> Pi0FastPolicy:
-    """A π0-FAST policy from a checkpoint folder, a hub id, or "tiny" (untrained, built without files).
+    """A π0-FAST policy from a checkpoint folder, a hub id, "tiny" (untrained, built without files) or
+    "random-full" (PaliGemma-3B sizes, random weights; bfloat16 unless ``dtype``).
 
     ``settings`` override ``Pi0FastConfig`` fields (e.g. ``prompt_format="openpi"``); ``dtype`` None keeps the
     checkpoint's.
@@ -210,6 +211,11 @@ def load(checkpoint: str | None = DEFAULT_CHECKPOINT, device: str = "cpu", dtype
     if checkpoint is None:
         raise ValueError("π0-FAST has no default checkpoint (no Bridge-tuned one is published in LeRobot's layout); "
                          "pass a local folder, a hub id, or 'tiny' for the untrained tiny model")
+    if checkpoint == "random-full":  # the full-size architecture with random weights, for timing
+        from policies.pi0fast.full import build_full_policy
+
+        return build_full_policy(device=device, dtype=resolve_dtype(dtype, "bfloat16"), execute_steps=execute_steps,
+                                 **settings)
     if checkpoint == "tiny":
         from policies.pi0fast.tiny import tiny_policy
 

@@ -40,13 +40,17 @@ def tiny_config(**overrides) -> Pi0FastConfig:
     return config.with_overrides(**overrides) if overrides else config
 
 
-def tiny_text_tokenizer() -> TextTokenizer:
-    """A Unigram tokenizer with PaliGemma's special ids (pad 0, eos 1, bos 2, unk 3) that can spell any ASCII text."""
+def text_pieces() -> list[tuple[str, float]]:
+    """Unigram pieces with PaliGemma's special ids (pad 0, eos 1, bos 2, unk 3) that can spell any ASCII text."""
     pieces = [("<pad>", 0.0), ("<eos>", 0.0), ("<bos>", 0.0), ("<unk>", 0.0)]
     pieces += [(c, -10.0) for c in dict.fromkeys(string.printable.replace(" ", "▁"))]
     pieces += [(w, -1.0) for w in TINY_WORDS] + [(f"▁{w}", -1.0) for w in TINY_WORDS]
-    pieces += [(f"▁{n}", -1.0) for n in range(-1, 256)]
-    tokenizer = Tokenizer(models.Unigram(pieces, unk_id=3, byte_fallback=False))
+    return pieces + [(f"▁{n}", -1.0) for n in range(-1, 256)]
+
+
+def tiny_text_tokenizer(pieces: list[tuple[str, float]] | None = None) -> TextTokenizer:
+    """A Unigram tokenizer over ``pieces`` (default ``text_pieces()``)."""
+    tokenizer = Tokenizer(models.Unigram(pieces or text_pieces(), unk_id=3, byte_fallback=False))
     tokenizer.normalizer = normalizers.Replace(" ", "▁")
     return TextTokenizer(tokenizer)
 

@@ -127,7 +127,12 @@ def check_compatible(config: SpatialVLAConfig, processor: SpatialVLAProcessor) -
 
 def load(checkpoint: str | Path = DEFAULT_CHECKPOINT, device: str | torch.device = "cpu",
          dtype: torch.dtype | str | None = None, *, unnorm_key: str = DEFAULT_UNNORM_KEY) -> SpatialVLAPolicy:
-    """The SpatialVLA policy from a checkpoint folder, a Hub id (online), or ``"tiny"`` (untrained, no files)."""
+    """The SpatialVLA policy from a checkpoint folder, a Hub id (online), ``"tiny"`` (untrained, no files) or
+    ``"random-full"`` (the full-size architecture with random weights, for timing; bfloat16 unless ``dtype``)."""
+    if str(checkpoint) == "random-full":
+        from policies.spatialvla.full import build_full_policy
+
+        return build_full_policy(device=device, dtype=resolve_dtype(dtype, "bfloat16"), unnorm_key=unnorm_key)
     if str(checkpoint) == "tiny":
         from policies.spatialvla.tiny import build_tiny_policy
 

@@ -1,0 +1,300 @@
+"""Per-model-call policy time of every decoding method, side by side, at the tiny or the full (random-weight) size.
+
+    python -m simpler_scale.bench decoding --policy spatialvla|pi0fast --size tiny|full [--device cpu|cuda]
+        [--dtype bfloat16|float32] [--steps N] [--warmup N] [--threads N] [--tokens N] [--save]
+
+Variants, run on the same drifting synthetic observations in interleaved rounds (the order rotates every round, so
+drift and neighbours' load hit all alike):
+
+- ``plain``: the floor — the same model calls (image features, prefill, one decode step per token) in a minimal
+  loop with argmax only, plus the same processing and action decoding; no method layer.
+- ``greedy``, ``scale``, ``sampling``, ``topk``, ``topp``, ``two-step``: one model call through the core's method
+  layer (``policy.act`` for SpatialVLA, whose every control step is a call; ``predict_chunk`` for π0-FAST, whose
+  call serves ``execute_steps`` control steps), with the configs' paper settings.
+
+Reported: median (p10, p90) seconds per call, ratios to greedy and greedy / plain, the method layer's ``choose``
+cost per token, tokens per call and peak memory (RSS on CPU; ``torch.cuda.max_memory_allocated`` per variant on
+CUDA). Best-of-N is not measured: it needs the batched token loop, which the policies do not offer yet.
+``--size full`` builds the published architectures with random weights and stand-in tokenizers (see
+``policies/*/full.py``): for timing only. ``--save`` writes the figures with the machine under ``benchmarks/``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import statistics
+import sys
+import time
+from collections.abc import Callable
+from datetime import UTC, datetime
+from pathlib import Path
+
+import numpy as np
+import torch
+
+import policies
+from policies.bridge_io import to_env_action
+from simpler_scale.checkpoints import DTYPES
+from simpler_scale.config import build_run_method, resolve
+from simpler_scale.methods import DecodingMethod
+from simpler_scale.types import Observation
+
+METHODS = ("greedy", "scale", "sampling", "topk", "topp", "two-step")
+SIZES = {"tiny": "tiny", "full": "random-full"}
+GOALS = {"greedy/plain": 1.01, "scale/greedy": 1.02, "two-step/greedy": 2.0}
+INSTRUCTION = {"spatialvla": "put carrot on plate", "pi0fast": "put the spoon on the towel"}
+STATE = np.array([0.3, 0.01, 0.12, 0.0, 0.05, -0.1, 0.0, 1.0])
+RESULTS_DIR = Path(__file__).resolve().parents[2] / "benchmarks"
+
+
+class ChooseTimer:
+    """Times every ``choose`` the method layer answers inside the policy's token loop (one pass, nothing re-run)."""
+
+    def __init__(self):
+        self.seconds, self.tokens = 0.0, 0
+
+    def wrap(self, generate: Callable) -> Callable:
+        def timed_generate(choose):
+            def timed(position, logits, vocab):
+                start = time.perf_counter()
+                token = choose(position, logits, vocab)
+                self.seconds += time.perf_counter() - start
+                self.tokens += 1
+                return token
+
+            return generate(timed)
+
+        return timed_generate
+
+    def take(self) -> tuple[float, int]:
+        """(mean seconds per token, tokens) since the last call."""
+        result = (self.seconds / max(self.tokens, 1), self.tokens)
+        self.seconds, self.tokens = 0.0, 0
+        return result
+
+
+class SpatialVLABench:
+    """One call = one control step: ``act`` (processing, the call, action decoding, ensembling, env mapping)."""
+
+    def __init__(self, policy, timer: ChooseTimer):
+        self.policy = policy
+        token_loop = policy.token_loop
+        policy.token_loop = lambda image, instruction: timer.wrap(token_loop(image, instruction))
+        self.generated = 0
+
+    def call(self, observation: Observation, method: DecodingMethod) -> None:
+        self.policy.act(observation, method)
+
+    @torch.inference_mode()
+    def plain(self, observation: Observation) -> None:
+        policy, model, processor = self.policy, self.policy.model, self.policy.processor
+        pixels = processor.pixel_values(observation.image).to(policy.pixel_dtype)
+        logits, cache = model.prefill(processor.prompt_ids(observation.instruction),
+                                      model.image_features(pixels, processor.intrinsic))
+        ids = [int(logits.argmax())]
+        while len(ids) < processor.num_action_tokens:
+            ids.append(int(model.decode_step(ids[-1], cache).argmax()))
+        to_env_action(policy.ensembler.add(processor.decode_actions(ids)[1]))
+        self.generated = len(ids)
+
+
+class Pi0FastBench:
+    """One call = ``predict_chunk`` (processing, the call, FAST decoding, un-normalisation)."""
+
+    def __init__(self, policy, timer: ChooseTimer):
+        self.policy = policy
+        generator = policy.generator
+        policy.generator = lambda inputs: timer.wrap(generator(inputs))
+        self.generated = 0
+
+    def call(self, observation: Observation, method: DecodingMethod) -> None:
+        self.policy.predict_chunk(observation.image, observation.instruction, observation.state, method)
+
+    @torch.no_grad()
+    def plain(self, observation: Observation) -> None:
+        policy, model = self.policy, self.policy.model
+        inputs = policy.prepare(observation.image, observation.instruction, observation.state)
+        prefix = [i for i, valid in zip(inputs.prompt_ids, inputs.prompt_mask, strict=True) if valid]
+        if policy.config.prompt_format == "lerobot":
+            prefix.append(policy.text.bos_id)
+        image = model.embed_image(inputs.pixels)
+        text = model.embed_text(torch.tensor([prefix], device=policy.device))
+        logits, cache = model.prefill(torch.cat([image, text.to(image.dtype)], dim=1))
+        ids = [int(logits.argmax())]
+        while ids[-1] not in (policy.text.end_id, policy.text.eos_id) and len(ids) < policy.config.max_decoding_steps:
+            ids.append(int(model.extend(ids[-1], cache).argmax()))
+        policy.unnormalize(policy.decode_actions(ids))
+        self.generated = len(ids)
+
+
+BENCHES = {"spatialvla": SpatialVLABench, "pi0fast": Pi0FastBench}
+
+
+def observations(count: int, policy: str, seed: int = 0) -> list[Observation]:
+    """A drifting synthetic scene, so consecutive calls (and SCALE's uncertainty history) differ."""
+    base = np.random.default_rng(seed).integers(0, 256, (480, 640, 3), dtype=np.uint8)
+    return [Observation(np.roll(base, (3 * i, 5 * i), axis=(0, 1)), INSTRUCTION[policy], np.zeros(7), 1.0, STATE)
+            for i in range(count)]
+
+
+def parse_args(argv: list[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="python -m simpler_scale.bench decoding",
+                                     description=__doc__.splitlines()[0])
+    parser.add_argument("--policy", choices=sorted(BENCHES), required=True)
+    parser.add_argument("--size", choices=sorted(SIZES), default="tiny")
+    parser.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    parser.add_argument("--dtype", choices=sorted(DTYPES), default=None,
+                        help="default: float32 for tiny, bfloat16 for full")
+    parser.add_argument("--steps", type=int, default=None, help="timed rounds (calls per variant); "
+                        "default 30 tiny, 2 full")
+    parser.add_argument("--warmup", type=int, default=None,
+                        help="untimed plain calls first (they run every kernel the variants use); default 2 tiny, 1 full")
+    parser.add_argument("--threads", type=int, default=1,
+                        help="torch intra-op threads; 1 keeps a shared machine from oversubscribing (0: torch's)")
+    parser.add_argument("--tokens", type=int, default=None,
+                        help="π0-FAST: cap on generated tokens per call (max_decoding_steps); default the model's. "
+                             "Random full-size weights rarely stop early, so every call runs to the cap")
+    parser.add_argument("--save", action="store_true", help="write the figures as JSON under benchmarks/")
+    args = parser.parse_args(argv)
+    full = args.size == "full"
+    args.dtype = args.dtype or ("bfloat16" if full else "float32")
+    args.steps = args.steps if args.steps is not None else (2 if full else 30)
+    args.warmup = args.warmup if args.warmup is not None else (1 if full else 2)
+    if args.steps < 1 or args.warmup < 0 or (args.tokens is not None and args.tokens < 1):
+        parser.error("--steps and --tokens must be >= 1, --warmup >= 0")
+    if args.tokens is not None and args.policy != "pi0fast":
+        parser.error("--tokens applies to --policy pi0fast only (SpatialVLA always generates 12 tokens)")
+    if args.device == "cuda" and not torch.cuda.is_available():
+        parser.error("--device cuda: torch sees no CUDA device here")
+    return args
+
+
+def peak_memory(device: str) -> int:
+    """Bytes: the process's peak RSS on CPU (Linux reports KiB), the allocator's peak since the last reset on CUDA."""
+    if device == "cuda":
+        return torch.cuda.max_memory_allocated()
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+
+
+def machine() -> dict:
+    return {"platform": platform.platform(), "processor": _cpu_model(), "cpus": os.cpu_count(),
+            "load_average": list(os.getloadavg()), "python": platform.python_version(), "torch": torch.__version__,
+            "cuda_device": torch.cuda.get_device_name() if torch.cuda.is_available() else None}
+
+
+def _cpu_model() -> str:
+    try:
+        lines = Path("/proc/cpuinfo").read_text().splitlines()
+    except OSError:
+        return platform.processor()
+    return next((line.split(":", 1)[1].strip() for line in lines if line.startswith("model name")), "")
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    config = resolve(args.policy)
+    options = {"max_decoding_steps": args.tokens} if args.tokens else {}
+    started = time.perf_counter()
+    print(f"building {args.policy} {args.size} ({SIZES[args.size]}) on {args.device} in {args.dtype} …", flush=True)
+    policy = policies.load(args.policy, SIZES[args.size], device=args.device, dtype=args.dtype, **options)
+    build_seconds = time.perf_counter() - started
+    build_memory = peak_memory(args.device)
+    print(f"built in {build_seconds:.1f} s, peak memory {build_memory / 2**30:.2f} GiB", flush=True)
+    if args.size == "full":
+        print("NOTE: random weights and stand-in tokenizers (real vocabulary sizes and special ids; the real "
+              "tokenizer files are not available offline): timings only, the actions are noise", flush=True)
+
+    timer = ChooseTimer()
+    bench = BENCHES[args.policy](policy, timer)
+    methods = {name: build_run_method(config, name) for name in METHODS}
+    for method in methods.values():
+        method.reset(seed=0)
+    variants: dict[str, Callable[[Observation], None]] = {"plain": bench.plain}
+    variants |= {name: (lambda observation, m=method: bench.call(observation, m)) for name, method in methods.items()}
+    names = list(variants)
+    times: dict[str, list[float]] = {name: [] for name in names}
+    choose: dict[str, list[float]] = {name: [] for name in METHODS}
+    tokens: dict[str, list[int]] = {name: [] for name in names}
+    memory: dict[str, int] = {}
+    scenes = observations(args.warmup + args.steps, args.policy)
+    for index, observation in enumerate(scenes[: args.warmup]):
+        bench.plain(observation)
+        print(f"warm-up call {index + 1}/{args.warmup} done, {time.perf_counter() - started:.0f} s so far", flush=True)
+    for index, observation in enumerate(scenes[args.warmup:]):
+        order = names[index % len(names):] + names[: index % len(names)]
+        for name in order:
+            if args.device == "cuda":
+                torch.cuda.reset_peak_memory_stats()
+            start = time.perf_counter()
+            variants[name](observation)
+            if args.device == "cuda":
+                torch.cuda.synchronize()
+            elapsed = time.perf_counter() - start
+            per_token, count = timer.take()
+            memory[name] = max(memory.get(name, 0), peak_memory(args.device))
+            times[name].append(elapsed)
+            tokens[name].append(bench.generated if name == "plain" else count)
+            if name != "plain":
+                choose[name].append(per_token)
+        print(f"round {index + 1}/{args.steps} done, {time.perf_counter() - started:.0f} s so far", flush=True)
+
+    figures = summarise(times, choose, tokens, memory)
+    report(args, figures, build_seconds, build_memory)
+    if args.save:
+        RESULTS_DIR.mkdir(exist_ok=True)
+        path = RESULTS_DIR / f"decoding-{args.policy}-{args.size}-{args.device}-{args.dtype}.json"
+        record = {"benchmark": "decoding", "finished_at": datetime.now(UTC).isoformat(timespec="seconds"),
+                  "machine": machine(), "device": args.device, "dtype": args.dtype, "threads": torch.get_num_threads(),
+                  "policy": args.policy, "size": args.size, "checkpoint": SIZES[args.size],
+                  "steps": args.steps, "warmup": args.warmup, "tokens_cap": args.tokens,
+                  "build_seconds": build_seconds, "build_peak_memory_bytes": build_memory,
+                  "command": " ".join(["python -m simpler_scale.bench decoding", *(sys.argv[2:] if argv is None
+                                                                                    else argv)]), **figures}
+        path.write_text(json.dumps(record, indent=2) + "\n")
+        print(f"saved {path}")
+    return 0
+
+
+def summarise(times, choose, tokens, memory) -> dict:
+    variants = {}
+    for name, seconds in times.items():
+        variants[name] = {
+            "median_s": statistics.median(seconds), "p10_s": float(np.percentile(seconds, 10)),
+            "p90_s": float(np.percentile(seconds, 90)), "seconds": seconds,
+            "tokens_per_call": statistics.fmean(tokens[name]), "peak_memory_bytes": memory[name],
+            "choose_s_per_token": statistics.median(choose[name]) if name in choose else None,
+        }
+    greedy = variants["greedy"]["median_s"]
+    ratios = {"greedy/plain": greedy / variants["plain"]["median_s"]}
+    ratios |= {f"{name}/greedy": variants[name]["median_s"] / greedy for name in METHODS if name != "greedy"}
+    return {"variants": variants, "ratios": ratios}
+
+
+def report(args, figures, build_seconds, build_memory) -> None:
+    variants, unit = figures["variants"], ("s" if args.size == "full" else "ms")
+    scale = 1.0 if unit == "s" else 1e3
+    print(f"\n{args.policy} {args.size} on {args.device} ({args.dtype}), {torch.get_num_threads()} threads, "
+          f"{args.steps} timed calls per variant after {args.warmup} warm-up call(s); load average "
+          f"{os.getloadavg()[0]:.1f}")
+    print(f"{'variant':<10} {'median ' + unit:>10} {'p10':>9} {'p90':>9} {'tokens':>7} {'choose µs/token':>16} "
+          f"{'peak GiB':>9}")
+    for name, row in variants.items():
+        per_token = "—" if row["choose_s_per_token"] is None else f"{row['choose_s_per_token'] * 1e6:.1f}"
+        print(f"{name:<10} {row['median_s'] * scale:>10.3f} {row['p10_s'] * scale:>9.3f} {row['p90_s'] * scale:>9.3f} "
+              f"{row['tokens_per_call']:>7.1f} {per_token:>16} {row['peak_memory_bytes'] / 2**30:>9.2f}")
+    for name, ratio in figures["ratios"].items():
+        goal = GOALS.get(name)
+        verdict = "" if goal is None else (f"  (goal ≈ {goal})" if name == "two-step/greedy"
+                                           else f"  (goal <= {goal}: {'OK' if ratio <= goal else 'ABOVE GOAL'})")
+        print(f"{name:<16} {ratio:.3f}{verdict}")
+    print("Best-of-N: not measured (needs the batched token loop; the policies decode one sequence per call)")
+
+
+if __name__ == "__main__":
+    sys.exit(main())
