@@ -16,7 +16,8 @@ Reported: median (p10, p90) seconds per call, ratios to greedy and greedy / plai
 cost per token, tokens per call and peak memory (RSS on CPU; ``torch.cuda.max_memory_allocated`` per variant on
 CUDA). Best-of-N is not measured: it needs the batched token loop, which the policies do not offer yet.
 ``--size full`` builds the published architectures with random weights and stand-in tokenizers (see
-``policies/*/full.py``): for timing only. ``--save`` writes the figures with the machine under ``benchmarks/``.
+``policies/*/full.py``): for timing only. ``--save`` writes the figures with the machine under ``benchmarks/``
+(``--out`` elsewhere).
 """
 
 from __future__ import annotations
@@ -158,7 +159,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--tokens", type=int, default=None,
                         help="π0-FAST: cap on generated tokens per call (max_decoding_steps); default the model's. "
                              "Random full-size weights rarely stop early, so every call runs to the cap")
-    parser.add_argument("--save", action="store_true", help="write the figures as JSON under benchmarks/")
+    parser.add_argument("--save", action="store_true", help="write the figures as JSON under --out")
+    parser.add_argument("--out", type=Path, default=RESULTS_DIR, help="folder for --save (default: benchmarks/)")
     args = parser.parse_args(argv)
     full = args.size == "full"
     args.dtype = args.dtype or ("bfloat16" if full else "float32")
@@ -247,8 +249,8 @@ def main(argv: list[str] | None = None) -> int:
     figures = summarise(times, choose, tokens, memory)
     report(args, figures, build_seconds, build_memory)
     if args.save:
-        RESULTS_DIR.mkdir(exist_ok=True)
-        path = RESULTS_DIR / f"decoding-{args.policy}-{args.size}-{args.device}-{args.dtype}.json"
+        args.out.mkdir(parents=True, exist_ok=True)
+        path = args.out / f"decoding-{args.policy}-{args.size}-{args.device}-{args.dtype}.json"
         record = {"benchmark": "decoding", "finished_at": datetime.now(UTC).isoformat(timespec="seconds"),
                   "machine": machine(), "device": args.device, "dtype": args.dtype, "threads": torch.get_num_threads(),
                   "policy": args.policy, "size": args.size, "checkpoint": SIZES[args.size],
