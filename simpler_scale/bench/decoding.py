@@ -159,6 +159,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     parser.add_argument("--tokens", type=int, default=None,
                         help="π0-FAST: cap on generated tokens per call (max_decoding_steps); default the model's. "
                              "Random full-size weights rarely stop early, so every call runs to the cap")
+    parser.add_argument("--methods", default=",".join(METHODS),
+                        help=f"comma-separated subset of {','.join(METHODS)} (greedy is always run; default all)")
     parser.add_argument("--save", action="store_true", help="write the figures as JSON under --out")
     parser.add_argument("--out", type=Path, default=RESULTS_DIR, help="folder for --save (default: benchmarks/)")
     args = parser.parse_args(argv)
@@ -168,6 +170,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     args.warmup = args.warmup if args.warmup is not None else (1 if full else 2)
     if args.steps < 1 or args.warmup < 0 or (args.tokens is not None and args.tokens < 1):
         parser.error("--steps and --tokens must be >= 1, --warmup >= 0")
+    unknown = sorted(set(args.methods.split(",")) - set(METHODS))
+    if unknown:
+        parser.error(f"--methods: unknown {', '.join(unknown)}; choose from {', '.join(METHODS)}")
+    args.methods = [name for name in METHODS if name == "greedy" or name in args.methods.split(",")]
     if args.tokens is not None and args.policy != "pi0fast":
         parser.error("--tokens applies to --policy pi0fast only (SpatialVLA always generates 12 tokens)")
     if args.device == "cuda" and not torch.cuda.is_available():
@@ -214,14 +220,14 @@ def main(argv: list[str] | None = None) -> int:
 
     timer = ChooseTimer()
     bench = BENCHES[args.policy](policy, timer)
-    methods = {name: build_run_method(config, name) for name in METHODS}
+    methods = {name: build_run_method(config, name) for name in args.methods}
     for method in methods.values():
         method.reset(seed=0)
     variants: dict[str, Callable[[Observation], None]] = {"plain": bench.plain}
     variants |= {name: (lambda observation, m=method: bench.call(observation, m)) for name, method in methods.items()}
     names = list(variants)
     times: dict[str, list[float]] = {name: [] for name in names}
-    choose: dict[str, list[float]] = {name: [] for name in METHODS}
+    choose: dict[str, list[float]] = {name: [] for name in methods}
     tokens: dict[str, list[int]] = {name: [] for name in names}
     memory: dict[str, int] = {}
     scenes = observations(args.warmup + args.steps, args.policy)
@@ -274,7 +280,8 @@ def summarise(times, choose, tokens, memory) -> dict:
         }
     greedy = variants["greedy"]["median_s"]
     ratios = {"greedy/plain": greedy / variants["plain"]["median_s"]}
-    ratios |= {f"{name}/greedy": variants[name]["median_s"] / greedy for name in METHODS if name != "greedy"}
+    ratios |= {f"{name}/greedy": row["median_s"] / greedy for name, row in variants.items()
+               if name not in ("plain", "greedy")}
     return {"variants": variants, "ratios": ratios}
 
 
