@@ -144,9 +144,10 @@ def test_materialise_is_deterministic_per_seed():
 
 @pytest.mark.parametrize("policy", ["spatialvla", "pi0fast"])
 def test_decoding_benchmark_saves_every_variant_side_by_side(tmp_path, policy):
-    assert decoding.main(["--policy", policy, "--steps", "2", "--warmup", "0", "--save", "--out", str(tmp_path)]) == 0
+    assert decoding.main(["--policy", policy, "--steps", "2", "--warmup", "0", "--best-of", "1,4", "--save",
+                          "--out", str(tmp_path)]) == 0
     record = json.loads((tmp_path / f"decoding-{policy}-tiny-cpu-float32.json").read_text())
-    assert set(record["variants"]) == {"plain", *decoding.METHODS}
+    assert set(record["variants"]) == {"plain", *decoding.METHODS, "best-of-1", "best-of-4"}
     assert {"platform", "processor", "cpus", "load_average", "torch"} <= set(record["machine"])
     assert record["threads"] == 1 and record["device"] == "cpu" and record["checkpoint"] == "tiny"
     variants = record["variants"]
@@ -156,11 +157,14 @@ def test_decoding_benchmark_saves_every_variant_side_by_side(tmp_path, policy):
     # Greedy through the method layer decodes exactly what the plain loop decodes; two-step calls the model twice.
     assert variants["greedy"]["tokens_per_call"] == variants["plain"]["tokens_per_call"]
     assert variants["two-step"]["tokens_per_call"] == 2 * variants["greedy"]["tokens_per_call"]
+    assert set(record["ratios"]) >= {"greedy/plain", "scale/greedy", "two-step/greedy", "best-of-4/greedy"}
     assert record["ratios"]["scale/greedy"] == pytest.approx(variants["scale"]["median_s"] / variants["greedy"]["median_s"])
 
 
 @pytest.mark.parametrize("arguments", [["--policy", "spatialvla", "--tokens", "8"], ["--policy", "openvla"],
-                                       ["--policy", "pi0fast", "--steps", "0"]])
+                                       ["--policy", "pi0fast", "--steps", "0"],
+                                       ["--policy", "pi0fast", "--methods", "greedy,beam"],
+                                       ["--policy", "pi0fast", "--best-of", "2,x"]])
 def test_decoding_benchmark_refuses_bad_arguments_with_exit_code_2(arguments, capsys):
     with pytest.raises(SystemExit) as exit_info:
         decoding.main(arguments)

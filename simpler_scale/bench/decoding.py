@@ -11,10 +11,13 @@ drift and neighbours' load hit all alike):
 - ``greedy``, ``scale``, ``sampling``, ``topk``, ``topp``, ``two-step``: one model call through the core's method
   layer (``policy.act`` for SpatialVLA, whose every control step is a call; ``predict_chunk`` for π0-FAST, whose
   call serves ``execute_steps`` control steps), with the configs' paper settings.
+- ``best-of-N`` for N in ``--best-of`` (default 1, 2, 4, 8, 16): N sampled chunks of the same observation in one
+  batched call (the ``sampling`` method, each sample with its own seed) — what verifier-based test-time scaling
+  pays before its verifier.
 
 Reported: median (p10, p90) seconds per call, ratios to greedy and greedy / plain, the method layer's ``choose``
-cost per token, tokens per call and peak memory (RSS on CPU; ``torch.cuda.max_memory_allocated`` per variant on
-CUDA). Best-of-N is not measured: it needs the batched token loop, which the policies do not offer yet.
+cost per token (per batched position for best-of-N), tokens per call and peak memory (the process's peak RSS so
+far on CPU; ``torch.cuda.max_memory_allocated`` per variant on CUDA).
 ``--size full`` builds the published architectures with random weights and stand-in tokenizers (see
 ``policies/*/full.py``): for timing only. ``--save`` writes the figures with the machine under ``benchmarks/``
 (``--out`` elsewhere).
@@ -60,12 +63,12 @@ class ChooseTimer:
 
     def wrap(self, generate: Callable) -> Callable:
         def timed_generate(choose):
-            def timed(position, logits, vocab):
+            def timed(*args, **kwargs):
                 start = time.perf_counter()
-                token = choose(position, logits, vocab)
+                tokens = choose(*args, **kwargs)
                 self.seconds += time.perf_counter() - start
-                self.tokens += 1
-                return token
+                self.tokens += 1  # one position of the batch
+                return tokens
 
             return generate(timed)
 
@@ -83,23 +86,27 @@ class SpatialVLABench:
 
     def __init__(self, policy, timer: ChooseTimer):
         self.policy = policy
-        token_loop = policy.token_loop
-        policy.token_loop = lambda image, instruction: timer.wrap(token_loop(image, instruction))
+        token_loop = policy.batch_token_loop
+        policy.batch_token_loop = lambda images, instructions: timer.wrap(token_loop(images, instructions))
         self.generated = 0
 
     def call(self, observation: Observation, method: DecodingMethod) -> None:
         self.policy.act(observation, method)
 
+    def sample_chunks(self, observation: Observation, methods: list[DecodingMethod]) -> None:
+        count = len(methods)
+        self.policy.predict_chunks([observation.image] * count, [observation.instruction] * count, methods)
+
     @torch.inference_mode()
     def plain(self, observation: Observation) -> None:
         policy, model, processor = self.policy, self.policy.model, self.policy.processor
         pixels = processor.pixel_values(observation.image).to(policy.pixel_dtype)
-        logits, cache = model.prefill(processor.prompt_ids(observation.instruction),
+        logits, state = model.prefill([processor.prompt_ids(observation.instruction)],
                                       model.image_features(pixels, processor.intrinsic))
-        ids = [int(logits.argmax())]
+        ids = [int(logits[0].argmax())]
         while len(ids) < processor.num_action_tokens:
-            ids.append(int(model.decode_step(ids[-1], cache).argmax()))
-        to_env_action(policy.ensembler.add(processor.decode_actions(ids)[1]))
+            ids.append(int(model.decode_step(ids[-1:], state)[0].argmax()))
+        to_env_action(policy.ensemblers[0].add(processor.decode_actions(ids)[1]))
         self.generated = len(ids)
 
 
@@ -108,12 +115,17 @@ class Pi0FastBench:
 
     def __init__(self, policy, timer: ChooseTimer):
         self.policy = policy
-        generator = policy.generator
-        policy.generator = lambda inputs: timer.wrap(generator(inputs))
+        generator = policy.batch_generator
+        policy.batch_generator = lambda inputs: timer.wrap(generator(inputs))
         self.generated = 0
 
     def call(self, observation: Observation, method: DecodingMethod) -> None:
         self.policy.predict_chunk(observation.image, observation.instruction, observation.state, method)
+
+    def sample_chunks(self, observation: Observation, methods: list[DecodingMethod]) -> None:
+        count = len(methods)
+        self.policy.predict_chunks([observation.image] * count, [observation.instruction] * count,
+                                   [observation.state] * count, methods)
 
     @torch.no_grad()
     def plain(self, observation: Observation) -> None:
@@ -122,12 +134,12 @@ class Pi0FastBench:
         prefix = [i for i, valid in zip(inputs.prompt_ids, inputs.prompt_mask, strict=True) if valid]
         if policy.config.prompt_format == "lerobot":
             prefix.append(policy.text.bos_id)
-        image = model.embed_image(inputs.pixels)
-        text = model.embed_text(torch.tensor([prefix], device=policy.device))
-        logits, cache = model.prefill(torch.cat([image, text.to(image.dtype)], dim=1))
-        ids = [int(logits.argmax())]
+        image = model.embed_image(inputs.pixels)[0]
+        text = model.embed_text(torch.tensor([prefix], device=policy.device))[0]
+        logits, state = model.prefill([torch.cat([image, text.to(image.dtype)])])
+        ids = [int(logits[0].argmax())]
         while ids[-1] not in (policy.text.end_id, policy.text.eos_id) and len(ids) < policy.config.max_decoding_steps:
-            ids.append(int(model.extend(ids[-1], cache).argmax()))
+            ids.append(int(model.extend(ids[-1:], state)[0].argmax()))
         policy.unnormalize(policy.decode_actions(ids))
         self.generated = len(ids)
 
@@ -161,6 +173,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                              "Random full-size weights rarely stop early, so every call runs to the cap")
     parser.add_argument("--methods", default=",".join(METHODS),
                         help=f"comma-separated subset of {','.join(METHODS)} (greedy is always run; default all)")
+    parser.add_argument("--best-of", default="1,2,4,8,16",
+                        help="comma-separated N for the best-of-N variants ('' for none)")
     parser.add_argument("--save", action="store_true", help="write the figures as JSON under --out")
     parser.add_argument("--out", type=Path, default=RESULTS_DIR, help="folder for --save (default: benchmarks/)")
     args = parser.parse_args(argv)
@@ -174,6 +188,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     if unknown:
         parser.error(f"--methods: unknown {', '.join(unknown)}; choose from {', '.join(METHODS)}")
     args.methods = [name for name in METHODS if name == "greedy" or name in args.methods.split(",")]
+    try:
+        args.best_of = [int(n) for n in args.best_of.split(",") if n.strip()]
+    except ValueError:
+        parser.error(f"--best-of: {args.best_of!r} is not a comma-separated list of integers")
+    if any(n < 1 for n in args.best_of):
+        parser.error("--best-of: every N must be >= 1")
     if args.tokens is not None and args.policy != "pi0fast":
         parser.error("--tokens applies to --policy pi0fast only (SpatialVLA always generates 12 tokens)")
     if args.device == "cuda" and not torch.cuda.is_available():
@@ -225,9 +245,14 @@ def main(argv: list[str] | None = None) -> int:
         method.reset(seed=0)
     variants: dict[str, Callable[[Observation], None]] = {"plain": bench.plain}
     variants |= {name: (lambda observation, m=method: bench.call(observation, m)) for name, method in methods.items()}
+    for count in args.best_of:
+        samplers = [build_run_method(config, "sampling") for _ in range(count)]
+        for seed, sampler in enumerate(samplers):
+            sampler.reset(seed=seed)
+        variants[f"best-of-{count}"] = lambda observation, m=samplers: bench.sample_chunks(observation, m)
     names = list(variants)
     times: dict[str, list[float]] = {name: [] for name in names}
-    choose: dict[str, list[float]] = {name: [] for name in methods}
+    choose: dict[str, list[float]] = {name: [] for name in names if name != "plain"}
     tokens: dict[str, list[int]] = {name: [] for name in names}
     memory: dict[str, int] = {}
     scenes = observations(args.warmup + args.steps, args.policy)
@@ -302,7 +327,6 @@ def report(args, figures, build_seconds, build_memory) -> None:
         verdict = "" if goal is None else (f"  (goal ≈ {goal})" if name == "two-step/greedy"
                                            else f"  (goal <= {goal}: {'OK' if ratio <= goal else 'ABOVE GOAL'})")
         print(f"{name:<16} {ratio:.3f}{verdict}")
-    print("Best-of-N: not measured (needs the batched token loop; the policies decode one sequence per call)")
 
 
 if __name__ == "__main__":
