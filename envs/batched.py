@@ -1,16 +1,25 @@
 """B episodes of one task stepped in lock-step behind one interface (the batched runner's env side).
 
 Every Bridge episode runs to the task's step limit, so the episodes of a batch start and end together.
-``make_batched_env`` picks the implementation: in this process for one slot (a subprocess would only add pickling).
+``make_batched_env`` picks the implementation:
+- one slot: ``SerialEnvs`` in this process (a subprocess would only add pickling and a second ManiSkill import);
+- CPU sim, B > 1: ``ProcessEnvs``, one ``BridgeEnv`` per worker process (ManiSkill's CPU backend has one env per
+  instance), stepped in parallel; observations come back pickled through a pipe (a 480×640 frame is ~1 ms);
+- GPU sim: ``ManiSkillBatchedEnv``, ManiSkill's own ``num_envs=B`` env with one episode id per sub-env.
 """
 
 from __future__ import annotations
 
+import contextlib
+import multiprocessing
+import time
+import traceback
 from collections.abc import Sequence
 
 import numpy as np
 
 from envs.bridge import BridgeEnv, StepInfo, make_env
+from envs.frames import axis_angle_to_controller_euler
 from envs.tasks import Task, get_task
 from simpler_scale.types import Observation
 
@@ -53,14 +62,194 @@ class SerialEnvs:
         self.envs = []
 
 
+class EnvWorkerError(RuntimeError):
+    """A worker process failed or died; the message names the episode it was playing."""
+
+
+def _serve(connection, task_name: str, settings: dict) -> None:
+    """A worker process: one BridgeEnv, driven by ("reset", (episode_id, seed)) / ("step", action) / ("close",)."""
+    env = None
+    try:
+        env = make_env(task_name, **settings)
+        connection.send(("ok", None))
+        while True:
+            command, *args = connection.recv()
+            if command == "close":
+                break
+            if command == "reset":
+                episode_id, seed = args[0]
+                connection.send(("ok", (env.reset(episode_id=episode_id, seed=seed), env.sim_seconds)))
+            else:
+                observation, info = env.step(args[0])
+                connection.send(("ok", (observation, info, env.sim_seconds)))
+    except (EOFError, KeyboardInterrupt):
+        pass
+    except BaseException:  # reported to the parent, which names the episode
+        connection.send(("error", traceback.format_exc()))
+    finally:
+        if env is not None:
+            env.close()
+        connection.close()
+
+
+class ProcessEnvs:
+    """``size`` BridgeEnvs, one per worker process (spawned: no simulator state is forked), stepped in parallel."""
+
+    def __init__(self, task: Task, size: int, **settings):
+        self.task = task
+        context = multiprocessing.get_context("spawn")
+        self._connections, self._processes = [], []
+        self._episodes: list[tuple[int, int] | None] = [None] * size
+        self._sim_seconds = [0.0] * size
+        try:
+            for slot in range(size):
+                parent, child = context.Pipe()
+                process = context.Process(target=_serve, args=(child, task.name, settings), daemon=True,
+                                          name=f"env-{task.name}-{slot}")
+                process.start()
+                child.close()
+                self._connections.append(parent)
+                self._processes.append(process)
+            self._gather(range(size), "start")
+        except BaseException:
+            self.close()
+            raise
+
+    @property
+    def size(self) -> int:
+        return len(self._connections)
+
+    def _gather(self, slots, doing: str) -> list:
+        results = []
+        for slot in slots:
+            try:
+                status, payload = self._connections[slot].recv()
+            except (EOFError, ConnectionError, OSError):
+                self._processes[slot].join(timeout=5)
+                status, payload = "died", f"exit code {self._processes[slot].exitcode}"
+            if status != "ok":
+                episode = self._episodes[slot]
+                what = (f"{self.task.name} episode {episode[0]} seed {episode[1]}" if episode is not None
+                        else f"{self.task.name}")
+                raise EnvWorkerError(f"the env worker process of {what} (slot {slot}) {status} during {doing}: "
+                                     f"{payload.strip()}")
+            results.append(payload)
+        return results
+
+    def reset(self, episodes: Sequence[tuple[int, int]]) -> list[Observation]:
+        _check_count(len(episodes), self.size)
+        self._episodes = [*map(tuple, episodes), *[None] * (self.size - len(episodes))]
+        for slot, episode in enumerate(episodes):
+            self._connections[slot].send(("reset", tuple(episode)))
+        results = self._gather(range(len(episodes)), "reset")
+        self._sim_seconds = [seconds for _, seconds in results]
+        return [observation for observation, _ in results]
+
+    def step(self, actions: np.ndarray) -> tuple[list[Observation], list[StepInfo]]:
+        actions = np.asarray(actions, dtype=np.float64)
+        for slot, action in enumerate(actions):
+            self._connections[slot].send(("step", action))
+        results = self._gather(range(len(actions)), "step")
+        self._sim_seconds[:len(results)] = [seconds for *_, seconds in results]
+        return [observation for observation, _, _ in results], [info for _, info, _ in results]
+
+    def sim_seconds(self) -> list[float]:
+        return list(self._sim_seconds)
+
+    def close(self) -> None:
+        for connection in self._connections:
+            with contextlib.suppress(BrokenPipeError, OSError):
+                connection.send(("close",))
+        for process in self._processes:
+            process.join(timeout=30)
+            if process.is_alive():
+                process.kill()
+                process.join()
+        for connection in self._connections:
+            connection.close()
+        self._connections, self._processes = [], []
+
+
+class ManiSkillBatchedEnv:
+    """ManiSkill's own ``num_envs=size`` Bridge env on the GPU sim, one episode id per sub-env (as SimplerEnv's
+    ManiSkill3 evaluation batches). CPU and GPU physics differ slightly, so its rows are not those of the CPU sim.
+    Idle sub-envs (a last batch smaller than ``size``) replay the first episode and get zero actions."""
+
+    def __init__(self, task: Task, size: int, **settings):
+        self.task = task
+        self._size = size
+        self.env = make_env(task, **settings, num_envs=size)
+        self._count = 0
+        self._sim_seconds = 0.0
+
+    @property
+    def size(self) -> int:
+        return self._size
+
+    def reset(self, episodes: Sequence[tuple[int, int]]) -> list[Observation]:
+        import torch
+
+        _check_count(len(episodes), self.size)
+        padded = [*episodes, *[episodes[0]] * (self.size - len(episodes))]
+        for episode_id, _ in padded:
+            if not 0 <= episode_id < self.task.num_setups:
+                raise ValueError(f"episode_id must be in 0..{self.task.num_setups - 1} for {self.task.name!r}")
+        env = self.env
+        started = time.perf_counter()
+        raw, _ = env._env.reset(seed=[int(seed) for _, seed in padded],
+                                options={"episode_id": torch.tensor([int(e) for e, _ in padded])})
+        self._count, env.steps_taken = len(episodes), 0
+        self._episodes = list(episodes)
+        instructions = env.unwrapped.get_language_instruction()
+        observations = [self._observation(raw, i, instructions[i]) for i in range(self._count)]
+        self._sim_seconds = time.perf_counter() - started
+        self._instructions = instructions
+        return observations
+
+    def _observation(self, raw: dict, index: int, instruction: str) -> Observation:
+        env = self.env
+        env.episode_id, env.seed = self._episodes[index]
+        env.instruction = instruction
+        return env._observation(raw, index)
+
+    def step(self, actions: np.ndarray) -> tuple[list[Observation], list[StepInfo]]:
+        import torch
+
+        env = self.env
+        if env.steps_taken >= self.task.max_steps:
+            raise RuntimeError(f"the batch already ran its {self.task.max_steps} steps; call reset()")
+        actions = np.asarray(actions, dtype=np.float64)
+        full = np.zeros((self.size, 7))
+        full[: len(actions)] = actions
+        controller = np.concatenate([full[:, :3], np.stack([axis_angle_to_controller_euler(a) for a in full[:, 3:6]]),
+                                     full[:, 6:]], axis=1)
+        started = time.perf_counter()
+        raw, _, _, _, info = env._env.step(torch.as_tensor(controller, dtype=torch.float32))
+        env.steps_taken += 1
+        observations = [self._observation(raw, i, self._instructions[i]) for i in range(self._count)]
+        self._sim_seconds += time.perf_counter() - started
+        return observations, [env._step_info(info, i) for i in range(self._count)]
+
+    def sim_seconds(self) -> list[float]:
+        """The batch's wall time, shared equally by its episodes."""
+        return [self._sim_seconds / max(self._count, 1)] * self._count
+
+    def close(self) -> None:
+        self.env.close()
+
+
 def _check_count(count: int, size: int) -> None:
     if not 1 <= count <= size:
         raise ValueError(f"a batch holds 1..{size} episodes, got {count}")
 
 
-def make_batched_env(task: Task | str, size: int, **settings) -> SerialEnvs:
+def make_batched_env(task: Task | str, size: int, **settings) -> SerialEnvs | ProcessEnvs | ManiSkillBatchedEnv:
     """``size`` lock-step slots of ``task``; ``settings`` are ``make_env``'s (the config's ``env`` section)."""
     task = get_task(task) if isinstance(task, str) else task
     if size < 1:
         raise ValueError(f"batch size must be >= 1, got {size}")
-    return SerialEnvs(task, size, **settings)
+    if settings.get("sim_backend", "cpu") != "cpu":
+        return ManiSkillBatchedEnv(task, size, **settings)
+    if size == 1:
+        return SerialEnvs(task, size, **settings)
+    return ProcessEnvs(task, size, **settings)
