@@ -244,7 +244,7 @@ def test_a_pi0fast_base_preprocessor_without_features_or_statistics_passes_value
             (folder / step.pop("state_file")).unlink()
         edit_json(folder / pipeline, base_layout)
     assert json.loads((folder / "config.json").read_text())["normalization_mapping"]["ACTION"] == "MEAN_STD"
-    with caplog.at_level(logging.WARNING, logger="policies.pi0fast.policy"):
+    with caplog.at_level(logging.WARNING, logger="policies.pi0fast"):
         policy = policies.load("pi0fast", str(folder))
     warnings = [r.getMessage() for r in caplog.records if "statistics" in r.getMessage()]
     assert len(warnings) == 1 and "has no action statistics" in warnings[0] and len(warnings[0].splitlines()) == 1

@@ -6,6 +6,7 @@ id, or "tiny"); ``FASTTokenizer`` is the action tokenizer on its own.
 
 from policies.pi0fast.configuration import Pi0FastConfig
 from policies.pi0fast.fast_tokenizer import FASTCounts, FASTTokenizer
-from policies.pi0fast.policy import DEFAULT_CHECKPOINT, Pi0FastPolicy, load
+from policies.pi0fast.loading import load
+from policies.pi0fast.policy import DEFAULT_CHECKPOINT, Pi0FastPolicy
 
 __all__ = ["DEFAULT_CHECKPOINT", "FASTCounts", "FASTTokenizer", "Pi0FastConfig", "Pi0FastPolicy", "load"]

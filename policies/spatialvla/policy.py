@@ -9,23 +9,20 @@ env's [xyz, axis-angle, ±1 gripper].
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from pathlib import Path
 
 import numpy as np
 import torch
 from torch import nn
 
 from policies.bridge_io import to_env_action
-from policies.spatialvla.configuration import SpatialVLAConfig, read_config
-from policies.spatialvla.modeling import SpatialVLAModel, build_model, load_weights
+from policies.spatialvla.configuration import SpatialVLAConfig
+from policies.spatialvla.modeling import SpatialVLAModel
 from policies.spatialvla.processing import (
     ACTION_TOKEN,
-    DEFAULT_UNNORM_KEY,
     IMAGE_TOKEN,
     SpatialVLAProcessor,
 )
 from simpler_scale.attention import AttentionTemperature
-from simpler_scale.checkpoints import resolve_checkpoint, resolve_dtype, weight_files, weight_names
 from simpler_scale.ensemble import ActionEnsembler
 from simpler_scale.methods import (
     BatchChooser,
@@ -166,30 +163,3 @@ def check_compatible(config: SpatialVLAConfig, processor: SpatialVLAProcessor) -
                         f"the vision tower {config.num_image_tokens} at {config.vision.image_size} px")
     if problems:
         raise ValueError("the checkpoint's processor does not fit its model: " + "; ".join(problems))
-
-
-def load(checkpoint: str | Path = DEFAULT_CHECKPOINT, device: str | torch.device = "cpu",
-         dtype: torch.dtype | str | None = None, *, unnorm_key: str = DEFAULT_UNNORM_KEY) -> SpatialVLAPolicy:
-    """The SpatialVLA policy from a checkpoint folder, a Hub id (online), ``"tiny"`` (untrained, no files) or
-    ``"random-full"`` (the full-size architecture with random weights, for timing; bfloat16 unless ``dtype``)."""
-    if str(checkpoint) == "random-full":
-        from policies.spatialvla.full import build_full_policy
-
-        return build_full_policy(device=device, dtype=resolve_dtype(dtype, "bfloat16"), unnorm_key=unnorm_key)
-    if str(checkpoint) == "tiny":
-        from policies.spatialvla.tiny import build_tiny_policy
-
-        return build_tiny_policy(device=device, dtype=resolve_dtype(dtype), unnorm_key=unnorm_key)
-    def validate_metadata(folder: Path) -> None:  # before a Hub id's weights are downloaded
-        config = read_config(folder)
-        weight_names(folder)
-        SpatialVLAProcessor.from_folder(folder, bos_token_id=config.bos_token_id, unnorm_key=unnorm_key)
-
-    folder = resolve_checkpoint(checkpoint, validate_metadata)
-    config = read_config(folder)
-    weight_files(folder)  # a folder without complete safetensors weights fails here, before anything is built
-    processor = SpatialVLAProcessor.from_folder(folder, bos_token_id=config.bos_token_id, unnorm_key=unnorm_key)
-    # None → the dtype the checkpoint was saved in (bfloat16 for the official ones, as SIMPLER runs them)
-    model = build_model(config, device, resolve_dtype(dtype, config.stored_dtype or "float32"))
-    load_weights(model, folder)
-    return SpatialVLAPolicy(model, processor, checkpoint=str(checkpoint))

@@ -1,0 +1,44 @@
+"""``load``: a SpatialVLA policy from a checkpoint folder, a Hub id, ``"tiny"`` or ``"random-full"``.
+
+It lives apart from the adapter so that the builders of the tiny and full-size models can import the adapter without
+the adapter importing them (no import cycle).
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import torch
+
+from policies.spatialvla.configuration import read_config
+from policies.spatialvla.modeling import build_model, load_weights
+from policies.spatialvla.policy import DEFAULT_CHECKPOINT, SpatialVLAPolicy
+from policies.spatialvla.processing import DEFAULT_UNNORM_KEY, SpatialVLAProcessor
+from simpler_scale.checkpoints import resolve_checkpoint, resolve_dtype, weight_files, weight_names
+
+
+def load(checkpoint: str | Path = DEFAULT_CHECKPOINT, device: str | torch.device = "cpu",
+         dtype: torch.dtype | str | None = None, *, unnorm_key: str = DEFAULT_UNNORM_KEY) -> SpatialVLAPolicy:
+    """The SpatialVLA policy from a checkpoint folder, a Hub id (online), ``"tiny"`` (untrained, no files) or
+    ``"random-full"`` (the full-size architecture with random weights, for timing; bfloat16 unless ``dtype``)."""
+    if str(checkpoint) == "random-full":
+        from policies.spatialvla.full import build_full_policy
+
+        return build_full_policy(device=device, dtype=resolve_dtype(dtype, "bfloat16"), unnorm_key=unnorm_key)
+    if str(checkpoint) == "tiny":
+        from policies.spatialvla.tiny import build_tiny_policy
+
+        return build_tiny_policy(device=device, dtype=resolve_dtype(dtype), unnorm_key=unnorm_key)
+    def validate_metadata(folder: Path) -> None:  # before a Hub id's weights are downloaded
+        config = read_config(folder)
+        weight_names(folder)
+        SpatialVLAProcessor.from_folder(folder, bos_token_id=config.bos_token_id, unnorm_key=unnorm_key)
+
+    folder = resolve_checkpoint(checkpoint, validate_metadata)
+    config = read_config(folder)
+    weight_files(folder)  # a folder without complete safetensors weights fails here, before anything is built
+    processor = SpatialVLAProcessor.from_folder(folder, bos_token_id=config.bos_token_id, unnorm_key=unnorm_key)
+    # None → the dtype the checkpoint was saved in (bfloat16 for the official ones, as SIMPLER runs them)
+    model = build_model(config, device, resolve_dtype(dtype, config.stored_dtype or "float32"))
+    load_weights(model, folder)
+    return SpatialVLAPolicy(model, processor, checkpoint=str(checkpoint))
