@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 import signal
 import subprocess
 import sys
@@ -121,26 +120,6 @@ def _rows(path: Path) -> list[dict]:
     if not path.exists():
         return []
     return [json.loads(line) for line in path.read_text().splitlines() if line.endswith("}")]
-
-
-@pytest.mark.slow
-def test_kill_9_mid_run_then_resume_runs_every_episode_once(tmp_path):
-    out = tmp_path / "run"
-    args = [sys.executable, "-m", "simpler_scale.run", "--policy", "scripted", "--tasks", "cube", "--episodes", "0:3",
-            "--out", str(out), "--no-progress"]
-    process = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    deadline = time.monotonic() + 300
-    while len(_rows(out / "episodes.jsonl")) < 1 and time.monotonic() < deadline and process.poll() is None:
-        time.sleep(0.2)
-    os.killpg(process.pid, signal.SIGKILL)
-    process.wait()
-    finished = _rows(out / "episodes.jsonl")
-    assert 1 <= len(finished) < 3
-    result = subprocess.run(args, capture_output=True, text=True, timeout=600)
-    assert result.returncode == 0, result.stderr
-    rows = _rows(out / "episodes.jsonl")
-    assert sorted(r["episode_id"] for r in rows) == [0, 1, 2]
-    assert rows[: len(finished)] == finished
 
 
 SCRIPTED_CARROT = ["--policy", "scripted", "--tasks", "carrot", "--out"]

@@ -244,10 +244,13 @@ def test_a_real_run_killed_mid_way_resumes_with_every_step_once(tmp_path):
         time.sleep(0.2)
     os.killpg(process.pid, signal.SIGKILL)
     process.wait()
-    assert 1 <= len(ResultsStore(out).rows()) < 3
+    finished = ResultsStore(out).rows()
+    assert 1 <= len(finished) < 3
     pd.read_parquet(out / STEPS_FOLDER)  # readable right after the kill
     result = subprocess.run(args, capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr
+    rows = ResultsStore(out).rows()
+    assert sorted(r["episode_id"] for r in rows) == [0, 1, 2] and rows[: len(finished)] == finished
     frame = pd.read_parquet(out / STEPS_FOLDER)
     assert len(frame) == 3 * 60 and not frame.duplicated(["task", "episode_id", "seed", "step"]).any()
     assert sorted(p.name for p in (out / STEPS_FOLDER).iterdir()) == [part_name("cube", e, 0) for e in range(3)]
