@@ -69,7 +69,7 @@ setup_venv() {
   "$venv/bin/python" -m pip install -q --upgrade pip
   # torch first and pinned: an unpinned torch pulls a multi-GB CUDA build.
   "$venv/bin/python" -m pip install -q -c "$root/requirements.lock" torch
-  "$venv/bin/python" -m pip install -q -c "$root/requirements.lock" -e "$root[dev]"
+  "$venv/bin/python" -m pip install -q -c "$root/requirements.lock" -e "$root[dev,ray]"
   echo "$want" >"$stamp"
 }
 
