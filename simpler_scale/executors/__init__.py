@@ -20,20 +20,13 @@ from pathlib import Path
 from typing import Any
 
 from simpler_scale.results import ResultsStore
-from simpler_scale.runner import EpisodeSpec, RunIdentity
+from simpler_scale.runner import EpisodeSpec, RunIdentity, batches, policy_settings
 
 log = logging.getLogger("simpler_scale")
-
-POLICY_SETTING_KEYS = ("policy", "checkpoint", "device", "dtype", "policy_options")
 
 
 class ExecutorError(RuntimeError):
     """An episode that could not be played (e.g. its worker died more often than the retry bound allows)."""
-
-
-def policy_settings(config: dict[str, Any]) -> dict[str, Any]:
-    """What ``policies.load`` needs: two jobs with equal settings share one loaded policy replica."""
-    return {key: config[key] for key in POLICY_SETTING_KEYS}
 
 
 @dataclass
@@ -88,24 +81,23 @@ class WorkItem:
         return f"{jobs[self.job].label}: {episodes}"
 
 
+def replica_key(config: dict[str, Any]) -> str:
+    """Jobs with equal keys share one loaded policy replica (same checkpoint, device, dtype, options)."""
+    return repr(sorted(policy_settings(config).items()))
+
+
 def settings_key(jobs: list[RunJob], item: WorkItem) -> str:
-    return repr(sorted(policy_settings(jobs[item.job].config).items()))
+    return replica_key(jobs[item.job].config)
 
 
 def plan_work(jobs: list[RunJob], batch_size: int) -> list[WorkItem]:
-    """The pending episodes of every job as work items: grouped by policy settings (in order of first appearance),
-    then job, then task, in batches of ≤ ``batch_size``."""
+    """The pending episodes of every job as work items: grouped by policy replica (in order of first appearance),
+    then job, then task, in batches of ≤ ``batch_size`` (``runner.batches``)."""
     groups: dict[str, list[int]] = {}
     for index, job in enumerate(jobs):
-        groups.setdefault(repr(sorted(policy_settings(job.config).items())), []).append(index)
-    items = []
-    for indices in groups.values():
-        for index in indices:
-            pending = jobs[index].pending()
-            for task in dict.fromkeys(s.task for s in pending):
-                of_task = [s for s in pending if s.task == task]
-                items += [WorkItem(index, tuple(of_task[i:i + batch_size])) for i in range(0, len(of_task), batch_size)]
-    return items
+        groups.setdefault(replica_key(job.config), []).append(index)
+    return [WorkItem(index, tuple(batch)) for indices in groups.values() for index in indices
+            for batch in batches(jobs[index].pending(), batch_size)]
 
 
 def take_next(queue: list[WorkItem], jobs: list[RunJob], loaded: str | None) -> WorkItem:
@@ -185,3 +177,25 @@ class WorkerHolder:
         if self.worker is not None:
             self.worker.close()
         self.worker, self.loaded = None, None
+
+
+def execute_jobs(jobs: list[RunJob], *, executor: str = "local", workers: int = 1, batch_size: int = 1,
+                 ray_address: str | None = None, progress: bool = True, description: str = "episodes") -> int:
+    """Plays every pending episode of ``jobs`` with the chosen executor; returns how many were played."""
+    for job in jobs:
+        done = len(job.specs) - len(job.pending())
+        if done:
+            log.info("%s: resuming, %d of %d episodes are already done", job.label, done, len(job.specs))
+    items = plan_work(jobs, batch_size)
+    bar = Progress(sum(len(item.specs) for item in items), enabled=progress, description=description,
+                   eta_after=workers * batch_size)
+    try:
+        if executor == "ray":
+            from simpler_scale.executors.ray import RayExecutor
+
+            ray_executor = RayExecutor(workers=workers, batch_size=batch_size, address=ray_address,
+                                       gpus_per_worker=int(any(str(j.config["device"]).startswith("cuda") for j in jobs)))
+            return ray_executor.run(jobs, items, bar)
+        return run_in_process(jobs, items, batch_size=batch_size, progress=bar)
+    finally:
+        bar.close()
