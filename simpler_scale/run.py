@@ -183,6 +183,8 @@ def execute(config: dict, method, digest: str, tasks: list, specs: list, out: Pa
 
     assets = maniskill_assets()  # the folder ManiSkill is imported with, which every make_env of this run uses
     log.info("assets: %s (%s)", assets.path, assets.source)
+    if config.get("executor", "local") == "ray":
+        return execute_on_ray(config, digest, specs, out, rerun_connect, progress)
     try:
         worker = EpisodeWorker(policy_settings(config), config["env"], config.get("batch_size", 1))
     except (CheckpointNotFoundError, policies.PolicyOptionError) as error:
@@ -200,6 +202,31 @@ def execute(config: dict, method, digest: str, tasks: list, specs: list, out: Pa
         finally:
             worker.close()
     print(summary_markdown(store.write_tables()), file=sys.stdout)
+    log.info("results: %s", out)
+    return 0
+
+
+def execute_on_ray(config: dict, digest: str, specs: list, out: Path, rerun_connect: str | None,
+                   progress: bool = True) -> int:
+    """``--executor ray``: the same run folder, its episodes played by ``--workers`` Ray actors."""
+    import policies
+    from simpler_scale.checkpoints import CheckpointNotFoundError
+    from simpler_scale.executors import ExecutorError, RunJob, execute_jobs
+    from simpler_scale.results import summary_markdown
+
+    job = RunJob(config, digest, out, specs, rerun_connect)
+    try:
+        execute_jobs([job], executor="ray", workers=config.get("workers", 1), batch_size=config.get("batch_size", 1),
+                     ray_address=config.get("ray_address"), progress=progress,
+                     description=f"{config['policy']} {config['method']}")
+    except (CheckpointNotFoundError, policies.PolicyOptionError) as error:
+        raise UsageError(str(error)) from None
+    except ExecutorError as error:
+        log.error("error: %s", error)
+        return 1
+    finally:
+        summary = job.store.write_tables()
+    print(summary_markdown(summary), file=sys.stdout)
     log.info("results: %s", out)
     return 0
 

@@ -101,7 +101,8 @@ def run_folder_name(policy: str, checkpoint: str | None, method: str) -> str:
 
 
 def _error_message(error: ValidationError) -> str:
-    first = error.errors()[0]
+    errors = error.errors()  # an unknown key first: a misspelt key also reads as a missing one
+    first = next((e for e in errors if e["type"] == "extra_forbidden"), errors[0])
     where = ".".join(str(part) for part in first["loc"]) or "(top level)"
     if first["type"] == "extra_forbidden":
         parent = first["loc"][:-1]
