@@ -9,7 +9,8 @@ Each (policy, checkpoint, method) gets the run folder ``DIR/<policy>_<checkpoint
 All pending episodes share one queue, grouped by checkpoint so a worker loads each checkpoint once. At the end DIR
 holds ``table.md`` / ``table.csv`` (the paper's Table 3 layout), ``deltas.md`` (each method against its block's
 greedy, paired Newcombe 95 % intervals) and ``table.png``. Exit codes as ``run``: 0, 2 (a mistake in the sweep file
-or the command line; one message naming the key), 130 (interrupted; finished episodes are kept).
+or the command line; one message naming the key), 1 (an episode's worker died more often than the retry bound
+allows), 130 (interrupted; finished episodes are kept).
 """
 
 from __future__ import annotations
@@ -379,7 +380,7 @@ def _sweep(args: argparse.Namespace) -> int:
         run.job.episode_log = _episode_log(run.job)
     from policies import PolicyOptionError
     from simpler_scale.checkpoints import CheckpointNotFoundError
-    from simpler_scale.executors import execute_jobs
+    from simpler_scale.executors import ExecutorError, execute_jobs
 
     try:
         execute_jobs([p.job for p in planned], executor=args.executor, workers=args.workers,
@@ -387,6 +388,9 @@ def _sweep(args: argparse.Namespace) -> int:
                      description=f"sweep {sweep.name}")
     except (CheckpointNotFoundError, PolicyOptionError) as error:
         raise SweepError(str(error)) from None
+    except ExecutorError as error:
+        print(f"error: {error}; finished episodes are saved, re-run the sweep to resume", file=sys.stderr)
+        return 1
     print(write_outputs(planned, out))
     log.info("sweep results: %s (%s, %s, %s)", out, TABLE_MARKDOWN, DELTAS_MARKDOWN, TABLE_PNG)
     return 0
