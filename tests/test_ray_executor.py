@@ -3,6 +3,7 @@ process killed mid-episode (exactly-once completion, then the retry bound), and 
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import subprocess
@@ -121,3 +122,34 @@ def test_an_episode_whose_worker_keeps_dying_ends_the_run_naming_it(tmp_path, ra
     assert "doomed: carrot episode 0 seed 0: the worker playing it died 1 times" in str(outcome["error"])
     assert "giving up after 0 retries" in str(outcome["error"])
     assert job.store.rows() == []
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_ctrl_c_stops_the_ray_workers_keeps_finished_episodes_and_the_run_resumes_locally(tmp_path):
+    from simpler_scale import sweep
+
+    path = tmp_path / "sweep.yaml"
+    path.write_text("name: interrupted\ntasks: [carrot]\nepisodes: '0:4'\n"
+                    "runs: [{policy: spatialvla, checkpoint: tiny, methods: [greedy]}]\n")
+    out = tmp_path / "out"
+    rows = out / "spatialvla_tiny_greedy" / "episodes.jsonl"
+    # SIGINT raises KeyboardInterrupt even where the test runner was started with SIGINT ignored (a background job)
+    code = ("import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+            "from simpler_scale.sweep import main; "
+            f"sys.exit(main([{str(path)!r}, '--out', {str(out)!r}, '--executor', 'ray', '--workers', '2', "
+            "'--no-progress']))")
+    process = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_for(lambda: rows.exists() and rows.read_bytes().count(b"\n") >= 1)
+        process.send_signal(signal.SIGINT)
+        _, stderr = process.communicate(timeout=120)
+    finally:
+        process.kill()
+    assert process.returncode == 130, stderr
+    assert "finished episodes are saved" in stderr and "Traceback" not in stderr
+    kept = rows.read_bytes().count(b"\n")
+    assert 1 <= kept < 4
+    assert sweep.main([str(path), "--out", str(out), "--no-progress"]) == 0  # the rest, on the local executor
+    keys = sorted(json.loads(line)["episode_id"] for line in rows.read_text().splitlines())
+    assert keys == [0, 1, 2, 3]

@@ -85,5 +85,5 @@ def main(argv: list[str] | None = None) -> int:
           f"{'met' if overhead <= OVERHEAD_GOAL else 'NOT met'})")
     print(f"scaling efficiency rate(2) / (2·rate(1)): {efficiency:.2f} (goal ≥ {EFFICIENCY_GOAL}: "
           f"{'met' if efficiency >= EFFICIENCY_GOAL else 'NOT met'})")
-    print(f"uptime: {Path('/proc/loadavg').read_text().strip()}")
+    print("load average over 1, 5, 15 min (uptime): " + ", ".join(f"{v:.2f}" for v in os.getloadavg()))
     return 0
