@@ -16,6 +16,7 @@ allows), 130 (interrupted; finished episodes are kept).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import math
@@ -151,10 +152,9 @@ def run_arguments(sweep: SweepFile, entry: SweepRun, method: str, out: Path) -> 
 
 
 def plan_runs(sweep: SweepFile, out: Path) -> list[PlannedRun]:
-    """Resolves every run of the grid exactly as ``run`` would (config, hash, episodes) and prepares its folder;
-    a folder that holds another configuration is refused before anything is played."""
+    """Resolves every run of the grid exactly as ``run`` would: config, hash, episodes (nothing is written)."""
     import envs
-    from simpler_scale import run
+    from simpler_scale import run, run_folder
     from simpler_scale.config import build_run_method, config_hash
     from simpler_scale.executors import RunJob
     from simpler_scale.runner import plan_episodes
@@ -165,22 +165,37 @@ def plan_runs(sweep: SweepFile, out: Path) -> list[PlannedRun]:
         for method in entry.methods:
             folder = out / run_folder_name(entry.policy, entry.checkpoint, method)
             try:
-                if entry.policy == "scripted" and method != GREEDY:
-                    raise SweepError("the scripted expert takes no decoding method: use methods: [greedy]")
                 config = run.build_config(run.parse_args(run_arguments(sweep, entry, method, folder)))
                 build_run_method(config, method)
-                tasks = run.select_tasks(config["tasks"])
-                specs = plan_episodes(tasks, str(config["episodes"]), config["seeds"], envs.parse_episodes)
-            except (SweepError, run.UsageError, ConfigError, MethodError, ValueError) as error:
-                raise SweepError(f"runs.{index} ({entry.policy}, method {method}): {error}") from None
+                tasks = [envs.get_task(name) for name in config["tasks"]]
+                specs = plan_episodes(tasks, config["episodes"], config["seeds"], envs.parse_episodes)
+            except (run.UsageError, ConfigError, MethodError, run_folder.RunFolderError, ValueError) as error:
+                message = " ".join(str(error).split())
+                raise SweepError(f"runs.{index} ({entry.policy}, method {method}): {message}") from None
             digest = config_hash(config, method, config["checkpoint"])
             planned.append(PlannedRun(block, method, RunJob(config, digest, folder, specs)))
-    for run_ in planned:
-        try:
-            run.prepare_run_dir(run_.job.run_dir, run_.job.config, run_.job.config_hash)
-        except run.UsageError as error:
-            raise SweepError(f"{error} (a sweep re-run must keep each run's configuration)") from None
     return planned
+
+
+def claim_folders(planned: list[PlannedRun], locks: contextlib.ExitStack) -> None:
+    """Takes every run folder as ``run`` does (writer lock, held in ``locks`` for the sweep; the config check; the
+    claim with the covered plan). A folder that holds episodes of another configuration, or that another process
+    is writing, is refused before any folder is claimed or any episode played."""
+    import envs
+    from simpler_scale import run_folder
+
+    plans = []
+    for run_ in planned:
+        job = run_.job
+        try:
+            run_folder.prepare(job.run_dir)
+            locks.enter_context(run_folder.RunLock(job.run_dir))
+            saved = run_folder.check_compatible(job.run_dir, job.config, job.config_hash, len(job.store.done_keys()))
+        except run_folder.RunFolderError as error:
+            raise SweepError(f"{error} (a sweep re-run must keep each run's configuration)") from None
+        plans.append(run_folder.covered_plan(saved, job.config, envs.parse_episodes, envs.get_task))
+    for run_, plan in zip(planned, plans, strict=True):
+        run_folder.claim(run_.job.run_dir, run_.job.config, run_.job.config_hash, plan)
 
 
 def _episode_log(job) -> logging.Logger:
@@ -371,6 +386,12 @@ def _sweep(args: argparse.Namespace) -> int:
     out = args.out or Path("runs") / "sweeps" / sweep.name
     _setup_logging()
     planned = plan_runs(sweep, out)
+    with contextlib.ExitStack() as locks:
+        claim_folders(planned, locks)
+        return _play(args, sweep, planned, out)
+
+
+def _play(args: argparse.Namespace, sweep: SweepFile, planned: list[PlannedRun], out: Path) -> int:
     pending = sum(len(p.job.pending()) for p in planned)
     total = sum(len(p.job.specs) for p in planned)
     print(f"sweep {sweep.name}: {len(planned)} runs, {pending} episodes to play ({total - pending} of {total} "
@@ -379,14 +400,14 @@ def _sweep(args: argparse.Namespace) -> int:
     for run in planned:
         run.job.episode_log = _episode_log(run.job)
     from policies import PolicyOptionError
-    from simpler_scale.checkpoints import CheckpointNotFoundError
+    from simpler_scale.checkpoints import CheckpointError
     from simpler_scale.executors import ExecutorError, execute_jobs
 
     try:
         execute_jobs([p.job for p in planned], executor=args.executor, workers=args.workers,
                      batch_size=args.batch_size, ray_address=args.ray_address, progress=not args.no_progress,
                      description=f"sweep {sweep.name}")
-    except (CheckpointNotFoundError, PolicyOptionError) as error:
+    except (CheckpointError, PolicyOptionError) as error:
         raise SweepError(str(error)) from None
     except ExecutorError as error:
         print(f"error: {error}; finished episodes are saved, re-run the sweep to resume", file=sys.stderr)

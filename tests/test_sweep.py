@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
 from pathlib import Path
 
@@ -42,11 +43,11 @@ def write_sweep(tmp_path: Path, data) -> Path:
     ("- just\n- a list\n", "must hold a mapping"),
     ("name: [unclosed\n", "is not valid YAML"),
     ({**GOOD, "runs": [{"policy": "spatialvla", "checkpoint": "tiny", "methods": ["beam"]}]},
-     "runs.0 (spatialvla, method beam): unknown method 'beam'; choose from greedy"),
+     "runs.0 (spatialvla, method beam): method = 'beam': unknown method 'beam'; choose from greedy"),
     ({**GOOD, "set": {"scale.T00": 1}}, "valid keys under scale: T0, alpha, kappa, sensitivity"),
     ({**GOOD, "tasks": ["sponge"]}, "valid tasks: spoon"),
     ({**GOOD, "episodes": "3:1"}, "episodes"),
-    ({**GOOD, "runs": [{"policy": "scripted", "methods": ["scale"]}]}, "use methods: [greedy]"),
+    ({**GOOD, "runs": [{"policy": "scripted", "methods": ["scale"]}]}, "the scripted expert takes no decoding method"),
 ])
 def test_bad_sweep_files_exit_2_naming_the_key(tmp_path, capsys, data, expected):
     code = sweep.main([str(write_sweep(tmp_path, data)), "--out", str(tmp_path / "out"), "--no-progress"])
@@ -76,7 +77,11 @@ def test_shipped_sweep_files_are_valid():
 
 
 def plan(tmp_path: Path, data: dict) -> list[sweep.PlannedRun]:
-    return sweep.plan_runs(sweep.load_sweep(write_sweep(tmp_path, data)), tmp_path / "out")
+    """The grid's runs with their folders claimed as a sweep claims them (the locks are released on return)."""
+    planned = sweep.plan_runs(sweep.load_sweep(write_sweep(tmp_path, data)), tmp_path / "out")
+    with contextlib.ExitStack() as locks:
+        sweep.claim_folders(planned, locks)
+    return planned
 
 
 def test_each_run_gets_the_folder_and_config_of_the_equivalent_run_command(tmp_path):
@@ -97,12 +102,15 @@ def test_each_run_gets_the_folder_and_config_of_the_equivalent_run_command(tmp_p
     assert saved["config_hash"] == scale.config_hash and saved["scale"]["T0"] == 0.5
 
 
-def test_a_changed_run_config_is_refused_for_its_folder(tmp_path, capsys):
-    plan(tmp_path, GOOD)
+def test_a_changed_run_config_is_refused_for_a_folder_with_episodes(tmp_path, capsys):
+    _, scale = plan(tmp_path, GOOD)
+    scale.job.store.append(fake_row(scale.job, "carrot", 0, 0, False))
     changed = write_sweep(tmp_path, {**GOOD, "set": {"scale.T0": 0.5}})
     assert sweep.main([str(changed), "--out", str(tmp_path / "out"), "--no-progress"]) == 2
     error = capsys.readouterr().err
-    assert "spatialvla_tiny_scale holds a run with another configuration" in error  # T0 is not greedy's
+    assert "spatialvla_tiny_scale holds 1 episode(s) of a run with another configuration" in error
+    assert "T0" in error and "Traceback" not in error
+    assert len(scale.job.store.rows()) == 1, "nothing was played"
 
 
 def fake_row(job, task: str, episode_id: int, seed: int, success: bool) -> dict:
