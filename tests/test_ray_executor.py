@@ -153,3 +153,19 @@ def test_ctrl_c_stops_the_ray_workers_keeps_finished_episodes_and_the_run_resume
     assert sweep.main([str(path), "--out", str(out), "--no-progress"]) == 0  # the rest, on the local executor
     keys = sorted(json.loads(line)["episode_id"] for line in rows.read_text().splitlines())
     assert keys == [0, 1, 2, 3]
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_run_cli_on_ray_then_resumed_locally_with_more_episodes(tmp_path, ray_cluster):
+    from simpler_scale.run import main
+
+    out = tmp_path / "run"
+    common = ["--policy", "scripted", "--tasks", "carrot", "--out", str(out), "--no-progress"]
+    assert main([*common, "--episodes", "0:2", "--executor", "ray", "--workers", "2"]) == 0
+    config = (out / "config.yaml").read_text()
+    assert "executor: ray" in config
+    assert main([*common, "--episodes", "0:3"]) == 0  # the local executor continues the Ray run's folder
+    rows = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    assert sorted(r["episode_id"] for r in rows) == [0, 1, 2]
+    assert len({r["config_hash"] for r in rows}) == 1, "executor and workers are not part of the config hash"
