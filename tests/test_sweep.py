@@ -119,7 +119,8 @@ def fake_row(job, task: str, episode_id: int, seed: int, success: bool) -> dict:
     row.update(policy=job.config["policy"], checkpoint="tiny", method=job.config["method"],
                config_hash=job.config_hash, task=task, episode_id=episode_id, seed=seed, success=success,
                any_grasped=success, any_consecutive_grasp=success, steps=60, model_calls=60, decode_failures=0,
-               sim_seconds=1.0, policy_seconds=1.0, record_seconds=0.0, asset_source="test")
+               sim_seconds=1.0, policy_seconds=1.0, record_seconds=0.0, asset_source="test",
+               finished_at="2026-01-01T00:00:00+00:00")
     return row
 
 
