@@ -17,7 +17,9 @@ from simpler_scale.config import config_hash, resolve
 from simpler_scale.executors import ExecutorError, Progress, RunJob, execute_jobs, plan_work
 from simpler_scale.runner import EpisodeSpec
 
-TIMING_COLUMNS = ("sim_seconds", "policy_seconds", "record_seconds", "finished_at")
+# Not outcomes: timings, and the label of how the asset folder was found (a process that set MS_ASSET_DIR itself
+# reads it back as "MS_ASSET_DIR"; Ray workers started after that inherit it) — the folder is the same.
+TIMING_COLUMNS = ("sim_seconds", "policy_seconds", "record_seconds", "finished_at", "asset_source")
 
 
 def test_local_executor_and_the_cli_import_nothing_of_ray():
