@@ -172,11 +172,13 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _loading_errors() -> tuple[type[Exception], ...]:
-    """What loading a policy raises for a user's mistake (a bad checkpoint folder, an unknown policy option)."""
+    """What loading a policy or the assets raises for a user's mistake (a bad checkpoint folder, an unknown policy
+    option, an MS_ASSET_DIR without the assets)."""
     import policies
+    from envs.assets import AssetsNotFoundError
     from simpler_scale.checkpoints import CheckpointError
 
-    return CheckpointError, policies.PolicyOptionError
+    return CheckpointError, policies.PolicyOptionError, AssetsNotFoundError
 
 
 def _run(args: argparse.Namespace, argv: list[str]) -> int:
@@ -213,16 +215,18 @@ def execute(config: dict, method, digest: str, tasks: list, specs: list, out: Pa
     from envs.bridge import maniskill_assets
     from simpler_scale.results import summary_markdown
     from simpler_scale.runner import EpisodeWorker, RunIdentity, policy_settings, run_local
+    from simpler_scale.steps import StepsStore
 
     if config["executor"] == "ray":
         return execute_on_ray(config, digest, specs, out, rerun_connect, store, plan, progress)
     worker = EpisodeWorker(policy_settings(config), config["env"], config["batch_size"])
     assets = maniskill_assets()  # the folder ManiSkill is imported with, which every make_env of this run uses
-    log.info("assets: %s (%s)", assets.path, assets.source)
+    log.info("assets: %s", assets.source)
     run_folder.claim(out, config, digest, plan)
     identity = RunIdentity(policy=config["policy"], checkpoint=worker.policy.checkpoint, method=config["method"],
                            config_hash=digest, asset_source=assets.source)
     done = store.done_keys()
+    steps_store = StepsStore(out, done)
     left = sum(spec.key not in done for spec in specs)
     try:
         if not left:
@@ -232,7 +236,8 @@ def execute(config: dict, method, digest: str, tasks: list, specs: list, out: Pa
                 total=left, desc=f"{config['policy']} {config['method']}", unit="ep", file=sys.stderr,
                 disable=not progress) as bar:
             run_local(specs, worker=worker, config=config, identity=identity, store=store,
-                      record=bool(config["record"]), rerun_connect=rerun_connect, progress=bar)
+                      record=bool(config["record"]), rerun_connect=rerun_connect, progress=bar,
+                      on_result=lambda result: steps_store.write(result.row, result.steps))
     except KeyboardInterrupt as interruption:
         cause = "SIGTERM" if isinstance(interruption, Terminated) else "Ctrl-C (SIGINT)"
         log.warning("interrupted by %s after %d new episode(s); %d of %d planned are done", cause,

@@ -13,7 +13,6 @@ used; plain PaliGemma checkpoints often store only ``embed_tokens``.
 
 from __future__ import annotations
 
-import json
 import logging
 from collections.abc import Sequence
 from pathlib import Path
@@ -25,14 +24,15 @@ from transformers import DynamicCache, PaliGemmaForConditionalGeneration
 from transformers.initialization import no_init_weights
 
 from policies.batching import Generation, LeftPadding
-from policies.pi0fast.configuration import LEROBOT_WEIGHT_PREFIX, Pi0FastConfig
+from policies.pi0fast.configuration import LEROBOT_WEIGHT_PREFIXES, Pi0FastConfig
+from simpler_scale.checkpoints import CheckpointError, check_safetensors, weight_files
 
 logger = logging.getLogger(__name__)
 
 EMBED_KEY = "model.language_model.embed_tokens.weight"
 HEAD_KEY = "lm_head.weight"
 KEY_MAPS = {
-    "lerobot": ((LEROBOT_WEIGHT_PREFIX, ""),),
+    "lerobot": tuple((prefix, "") for prefix in LEROBOT_WEIGHT_PREFIXES),
     "paligemma": (  # transformers 4.x names first, then the 5.x names, which are the module's own
         ("language_model.model.", "model.language_model."),
         ("language_model.lm_head.", "lm_head."),
@@ -43,9 +43,12 @@ KEY_MAPS = {
     ),
 }
 """Checkpoint key prefix → module key prefix, tried in order; a key no rule matches is unexpected."""
+FLOAT32_PARAMETERS = ("vision_tower", "multi_modal_projector", "input_layernorm", "post_attention_layernorm",
+                      "model.norm")
+"""Parameter-name parts LeRobot 0.6 keeps in float32 under ``"dtype": "bfloat16"`` (substring match, as it does)."""
 
 
-class WeightLoadError(ValueError):
+class WeightLoadError(CheckpointError):
     """The checkpoint's tensors do not fit the model."""
 
 
@@ -74,17 +77,20 @@ class Pi0FastModel(nn.Module):
         return [layer.self_attn for layer in self.vision_tower.vision_model.encoder.layers]
 
     def set_dtype(self, dtype: torch.dtype) -> None:
-        """Casts the model; in half precision the vision tower stays float32, as LeRobot keeps it."""
+        """Casts the model; in half precision the parameters LeRobot 0.6's ``to_bfloat16_for_selected_params`` keeps
+        in float32 stay float32 (the vision tower, the projector and the RMSNorm weights)."""
         self.to(dtype)
         if dtype != torch.float32:
-            self.vision_tower.float()
+            for name, parameter in self.paligemma.named_parameters():
+                if any(selector in name for selector in FLOAT32_PARAMETERS):
+                    parameter.data = parameter.data.float()
 
     @torch.no_grad()
     def embed_image(self, pixels: torch.Tensor) -> torch.Tensor:
         """(B, 3, H, W) pixels in [-1, 1] → (B, image tokens, width) projected features."""
         features = self.vision_tower(pixel_values=pixels.float()).last_hidden_state
         projector = self.paligemma.model.multi_modal_projector
-        return projector(features.to(projector.linear.weight.dtype))
+        return projector(features.to(projector.linear.weight.dtype)).to(self.language_model.embed_tokens.weight.dtype)
 
     @torch.no_grad()
     def embed_text(self, ids: torch.Tensor) -> torch.Tensor:
@@ -125,13 +131,8 @@ class Pi0FastModel(nn.Module):
 
 def checkpoint_tensors(folder: Path) -> dict[str, tuple[Path, str, tuple[int, ...]]]:
     """Module key → (file, checkpoint key, shape) for every tensor of the checkpoint, read from the headers only."""
-    files = _weight_files(folder)
-    entries: dict[str, tuple[Path, list[int]]] = {}
-    for file in files:
-        with safe_open(file, "pt") as handle:
-            for key in handle.keys():  # noqa: SIM118 (safe_open is not a dict)
-                entries[key] = (file, handle.get_slice(key).get_shape())
-    layout = "lerobot" if any(k.startswith(LEROBOT_WEIGHT_PREFIX) for k in entries) else "paligemma"
+    entries = {key: (file, shape) for file in weight_files(folder) for key, shape in check_safetensors(file).items()}
+    layout = "lerobot" if any(k.startswith(LEROBOT_WEIGHT_PREFIXES) for k in entries) else "paligemma"
     mapped: dict[str, tuple[Path, str, tuple[int, ...]]] = {}
     unmapped = []
     for key, (file, shape) in entries.items():
@@ -151,12 +152,13 @@ def load_weights(model: Pi0FastModel, tensors: dict[str, tuple[Path, str, tuple[
     """Copies the checkpoint (as ``dtype``, onto ``device``) into ``model``, checking names and shapes against the
     module's own."""
     expected = {k: tuple(v.shape) for k, v in model.paligemma.state_dict().items()}
+    source = ", ".join(sorted({str(file) for file, _, _ in tensors.values()})) or "the checkpoint"
     tensors = dict(tensors)
     if HEAD_KEY in tensors and EMBED_KEY in tensors:
         tensors.pop(EMBED_KEY if layout == "lerobot" else HEAD_KEY)
     tied = tensors.pop(HEAD_KEY, None) or tensors.get(EMBED_KEY)
     if tied is None:
-        raise WeightLoadError(f"the checkpoint has neither {HEAD_KEY} nor {EMBED_KEY}")
+        raise WeightLoadError(f"{source} has neither {HEAD_KEY} nor {EMBED_KEY}")
     tensors[EMBED_KEY] = tied
     wanted = set(expected) - {HEAD_KEY}
     missing = sorted(wanted - set(tensors))
@@ -166,7 +168,7 @@ def load_weights(model: Pi0FastModel, tensors: dict[str, tuple[Path, str, tuple[
     problems = [f"{len(items)} {what}: {', '.join(items[:20])}" for what, items in
                 (("missing", missing), ("unexpected", unexpected), ("with mismatched shapes", mismatched)) if items]
     if problems:
-        raise WeightLoadError("the checkpoint does not fit the π0-FAST model: " + "; ".join(problems))
+        raise WeightLoadError(f"{source} does not fit the π0-FAST model: " + "; ".join(problems))
     state = {}
     for file in {file for file, _, _ in tensors.values()}:
         with safe_open(file, "pt", device=str(device)) as handle:
@@ -175,22 +177,6 @@ def load_weights(model: Pi0FastModel, tensors: dict[str, tuple[Path, str, tuple[
                     state[target] = handle.get_tensor(key).to(dtype)
     model.paligemma.load_state_dict(state, strict=False, assign=True)
     model.paligemma.lm_head.weight = model.language_model.embed_tokens.weight
-
-
-def _weight_files(folder: Path) -> list[Path]:
-    index = folder / "model.safetensors.index.json"
-    if index.is_file():
-        names = sorted(set(json.loads(index.read_text())["weight_map"].values()))
-        files = [folder / name for name in names]
-    elif (folder / "model.safetensors").is_file():
-        files = [folder / "model.safetensors"]
-    else:
-        raise FileNotFoundError(f"no weights in {folder}: expected model.safetensors or model.safetensors.index.json "
-                                f"(only safetensors are loaded)")
-    absent = [str(f) for f in files if not f.is_file()]
-    if absent:
-        raise FileNotFoundError(f"weight shard(s) listed in {index} are missing: {', '.join(absent)}")
-    return files
 
 
 def _map_key(key: str, rules: tuple[tuple[str, str], ...]) -> str | None:

@@ -21,6 +21,7 @@ from typing import Any
 
 from simpler_scale.results import ResultsStore
 from simpler_scale.runner import EpisodeSpec, RunIdentity, batches, policy_settings
+from simpler_scale.steps import StepsStore
 
 log = logging.getLogger("simpler_scale")
 
@@ -40,6 +41,7 @@ class RunJob:
     rerun_connect: str | None = None
     store: ResultsStore = field(init=False)
     episode_log: logging.Logger | None = None  # also gets each episode's line (a sweep's per-folder run.log)
+    steps_store: StepsStore | None = field(init=False, default=None)  # opened at the first record (under the lock)
 
     def __post_init__(self):
         self.run_dir = Path(self.run_dir)
@@ -59,7 +61,10 @@ class RunJob:
                            config_hash=self.config_hash, asset_source=asset_source)
 
     def record(self, result) -> None:
-        """Appends one finished ``EpisodeResult`` (the driver's only write) and logs its line."""
+        """Writes one finished ``EpisodeResult`` — its steps, then its row (the driver's only writes) — and logs it."""
+        if self.steps_store is None:
+            self.steps_store = StepsStore(self.run_dir, self.store.done_keys())
+        self.steps_store.write(result.row, result.steps)
         self.store.append(result.row)
         row, spec = result.row, result.spec
         line = "%s %s episode %d seed %d: %s, grasped=%s, %d steps, policy %.1fs, sim %.1fs%s"
