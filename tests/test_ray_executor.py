@@ -161,6 +161,7 @@ def test_ctrl_c_stops_the_ray_workers_keeps_finished_episodes_and_the_run_resume
 @pytest.mark.slow
 def test_run_cli_on_ray_then_resumed_locally_with_more_episodes(tmp_path, ray_cluster):
     from simpler_scale.run import main
+    from simpler_scale.steps import read_steps
 
     out = tmp_path / "run"
     common = ["--policy", "scripted", "--tasks", "carrot", "--out", str(out), "--no-progress"]
@@ -171,3 +172,5 @@ def test_run_cli_on_ray_then_resumed_locally_with_more_episodes(tmp_path, ray_cl
     rows = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
     assert sorted(r["episode_id"] for r in rows) == [0, 1, 2]
     assert len({r["config_hash"] for r in rows}) == 1, "executor and workers are not part of the config hash"
+    steps = read_steps(out)  # the driver wrote every episode's steps, Ray's and the local one's
+    assert sorted(steps.groupby("episode_id").size().items()) == [(0, 60), (1, 60), (2, 60)]
