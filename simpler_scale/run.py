@@ -217,14 +217,14 @@ def execute(config: dict, method, digest: str, tasks: list, specs: list, out: Pa
     from simpler_scale.runner import EpisodeWorker, RunIdentity, policy_settings, run_local
     from simpler_scale.steps import StepsStore
 
+    if config["executor"] == "ray":
+        return execute_on_ray(config, digest, specs, out, rerun_connect, store, plan, progress)
     worker = EpisodeWorker(policy_settings(config), config["env"], config["batch_size"])
     assets = maniskill_assets()  # the folder ManiSkill is imported with, which every make_env of this run uses
     log.info("assets: %s", assets.source)
     run_folder.claim(out, config, digest, plan)
     identity = RunIdentity(policy=config["policy"], checkpoint=worker.policy.checkpoint, method=config["method"],
                            config_hash=digest, asset_source=assets.source)
-    if config["executor"] != "local":  # the Ray executor (branch scale-out) dispatches here
-        log.warning("executor %r is not available in this build; running locally", config["executor"])
     done = store.done_keys()
     steps_store = StepsStore(out, done)
     left = sum(spec.key not in done for spec in specs)
@@ -246,6 +246,29 @@ def execute(config: dict, method, digest: str, tasks: list, specs: list, out: Pa
         raise
     finally:
         worker.close()
+        if store.path.exists():
+            print(summary_markdown(store.write_tables()), file=sys.stdout)
+            log.info("results: %s", out)
+    return 0
+
+
+def execute_on_ray(config: dict, digest: str, specs: list, out: Path, rerun_connect: str | None, store, plan: dict,
+                   progress: bool = True) -> int:
+    """``--executor ray``: the same run folder, its episodes played by ``--workers`` Ray actors (each builds its own
+    policy replica, so the folder is claimed before the episodes are handed out); this process alone writes."""
+    from simpler_scale.executors import ExecutorError, RunJob, execute_jobs
+    from simpler_scale.results import summary_markdown
+
+    run_folder.claim(out, config, digest, plan)
+    job = RunJob(config, digest, out, specs, rerun_connect)
+    try:
+        execute_jobs([job], executor="ray", workers=config["workers"], batch_size=config["batch_size"],
+                     ray_address=config["ray_address"], progress=progress,
+                     description=f"{config['policy']} {config['method']}")
+    except ExecutorError as error:
+        log.error("error: %s", error)
+        return 1
+    finally:
         if store.path.exists():
             print(summary_markdown(store.write_tables()), file=sys.stdout)
             log.info("results: %s", out)
