@@ -196,6 +196,7 @@ class ManiSkillBatchedEnv:
                 raise ValueError(f"episode_id must be in 0..{self.task.num_setups - 1} for {self.task.name!r}")
         env = self.env
         started = time.perf_counter()
+        env.send_robot_home()
         raw, _ = env._env.reset(seed=[int(seed) for _, seed in padded],
                                 options={"episode_id": torch.tensor([int(e) for e, _ in padded])})
         self._count, env.steps_taken = len(episodes), 0

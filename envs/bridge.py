@@ -69,6 +69,9 @@ class BridgeEnv:
         self.steps_taken = 0
         self.sim_seconds = 0.0  # wall time inside reset/step since the last reset (simulation + rendering)
         self.instruction = ""
+        robot = self.unwrapped.agent.robot  # ManiSkill's own reset at construction left it at the task's home pose
+        self._home_pose = robot.pose.raw_pose.clone()
+        self._home_qpos = robot.get_qpos().clone()
 
     @property
     def unwrapped(self):
@@ -84,12 +87,31 @@ class BridgeEnv:
         import torch
 
         started = time.perf_counter()
+        self.send_robot_home()
         raw, _ = self._env.reset(seed=int(seed), options={"episode_id": torch.tensor([int(episode_id)])})
         self.episode_id, self.seed, self.steps_taken = int(episode_id), int(seed), 0
         self.instruction = self.unwrapped.get_language_instruction()[0]
         observation = self._observation(raw)
         self.sim_seconds = time.perf_counter() - started
         return observation
+
+    def send_robot_home(self) -> None:
+        """Puts the robot at its home pose, at rest and driven to stay there, before ManiSkill's reset.
+
+        ManiSkill 3.0.1's Bridge reset lets the new layout's objects settle *before* it moves the robot home, with the
+        arm where the previous episode left it and its joints still driven toward the last action's targets; an arm
+        in the way changes where the objects come to rest (by millimetres, enough to change the first frame). Homing
+        first makes every reset independent of what the env played before, so an episode's row does not depend on
+        the order or batch it was played in.
+        """
+        import torch
+        from mani_skill.utils.structs.pose import Pose
+
+        robot = self.unwrapped.agent.robot
+        robot.set_pose(Pose.create(self._home_pose))
+        robot.set_qpos(self._home_qpos)
+        robot.set_qvel(torch.zeros_like(self._home_qpos))
+        robot.set_joint_drive_targets(self._home_qpos, joints=robot.get_active_joints())
 
     def step(self, action: np.ndarray) -> tuple[Observation, StepInfo]:
         """Applies a 7-D action [Δxyz (m), axis-angle (rad), gripper +1 open / −1 close], base frame."""

@@ -190,6 +190,22 @@ def test_same_episode_and_seed_give_identical_layouts(bridge_envs):
 
 
 @pytest.mark.sim
+def test_a_reset_does_not_depend_on_where_the_last_episode_left_the_arm(bridge_envs):
+    """ManiSkill settles the new layout before it moves the robot home: an arm parked where the next episode's
+    carrot lands used to fling the carrot away (0.87 m here) and change the first frame."""
+    env = bridge_envs["carrot"]
+    fresh = env.reset(episode_id=1, seed=0)
+    spot = fresh.extras["source_pose"][:3]
+    observation = env.reset(episode_id=0, seed=0)
+    for _ in range(40):
+        observation, _ = env.step(np.r_[np.clip(spot - observation.ee_pose[:3], -0.03, 0.03), 0, 0, 0, 1.0])
+    assert np.abs(observation.ee_pose[:3] - spot).max() < 0.01  # the gripper waits where the carrot will appear
+    again = env.reset(episode_id=1, seed=0)
+    assert np.array_equal(again.image, fresh.image)
+    assert np.array_equal(again.extras["source_pose"], fresh.extras["source_pose"])
+
+
+@pytest.mark.sim
 def test_different_episodes_give_different_layouts(bridge_envs):
     for name, episodes in (("spoon", range(6)), ("eggplant", (0, 1, 8, 9))):
         layouts = [_initial_poses(bridge_envs[name], e, 0) for e in episodes]
