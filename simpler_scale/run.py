@@ -183,7 +183,7 @@ def _loading_errors() -> tuple[type[Exception], ...]:
 
 def _run(args: argparse.Namespace, argv: list[str]) -> int:
     config = build_config(args)
-    method = build_run_method(config, config["method"])
+    build_run_method(config, config["method"])  # a method that cannot be built fails before any env or model
     digest = config_hash(config, config["method"], config["checkpoint"])
     _check_viewer(args.rerun_connect, bool(config["record"]))
 
@@ -201,43 +201,35 @@ def _run(args: argparse.Namespace, argv: list[str]) -> int:
         _setup_logging(out)
         log.info("invocation: %s %s (pid %d)", _prog(), shlex.join(argv), os.getpid())
         plan = run_folder.covered_plan(saved, config, envs.parse_episodes, envs.get_task)
-        return execute(config, method, digest, tasks, specs, out, args.rerun_connect, store, plan,
-                       progress=not args.no_progress)
+        return execute(config, digest, specs, out, args.rerun_connect, store, plan, progress=not args.no_progress)
 
 
-def execute(config: dict, method, digest: str, tasks: list, specs: list, out: Path, rerun_connect: str | None,
-            store, plan: dict, progress: bool = True) -> int:
-    """Builds the policy, claims the folder, plays the episodes not yet done; tables are written even when
-    interrupted."""
-    from tqdm import tqdm
-    from tqdm.contrib.logging import logging_redirect_tqdm
-
+def execute(config: dict, digest: str, specs: list, out: Path, rerun_connect: str | None, store, plan: dict,
+            progress: bool = True) -> int:
+    """Claims the folder and plays the episodes not yet done with the configured executor (this process, or
+    ``--workers`` Ray actors each with its own policy replica; only this process writes); the tables are written
+    even when interrupted. Locally the policy is loaded before the claim; Ray's actors load theirs after it (a folder
+    whose policy then fails to load holds no episode, so the corrected command claims it anew)."""
+    from envs.batched import EnvWorkerError
     from envs.bridge import maniskill_assets
+    from simpler_scale.executors import ExecutorError, RunJob, WorkerHolder, execute_jobs
     from simpler_scale.results import summary_markdown
-    from simpler_scale.runner import EpisodeWorker, RunIdentity, policy_settings, run_local
-    from simpler_scale.steps import StepsStore
 
-    if config["executor"] == "ray":
-        return execute_on_ray(config, digest, specs, out, rerun_connect, store, plan, progress)
-    worker = EpisodeWorker(policy_settings(config), config["env"], config["batch_size"])
-    assets = maniskill_assets()  # the folder ManiSkill is imported with, which every make_env of this run uses
-    log.info("assets: %s", assets.source)
+    log.info("assets: %s", maniskill_assets().source)
+    job = RunJob(config, digest, out, specs, rerun_connect)
+    holder = None
+    if config["executor"] == "local":  # a policy that fails to load leaves the folder unclaimed
+        holder = WorkerHolder(config["batch_size"])
+        holder.load(job)
     run_folder.claim(out, config, digest, plan)
-    identity = RunIdentity(policy=config["policy"], checkpoint=worker.policy.checkpoint, method=config["method"],
-                           config_hash=digest, asset_source=assets.source)
     done = store.done_keys()
-    steps_store = StepsStore(out, done)
-    left = sum(spec.key not in done for spec in specs)
     try:
-        if not left:
-            log.info("nothing left to run: all %d episodes are already done", len(specs))
-            return 0
-        with logging_redirect_tqdm(loggers=[log]), tqdm(  # log lines are written above the bar, not glued to it
-                total=left, desc=f"{config['policy']} {config['method']}", unit="ep", file=sys.stderr,
-                disable=not progress) as bar:
-            run_local(specs, worker=worker, config=config, identity=identity, store=store,
-                      record=bool(config["record"]), rerun_connect=rerun_connect, progress=bar,
-                      on_result=lambda result: steps_store.write(result.row, result.steps))
+        execute_jobs([job], executor=config["executor"], workers=config["workers"], batch_size=config["batch_size"],
+                     ray_address=config["ray_address"], progress=progress,
+                     description=f"{config['policy']} {config['method']}", holder=holder)
+    except (ExecutorError, EnvWorkerError) as error:  # finished episodes are kept; a re-run resumes
+        log.error("error: %s", error)
+        return 1
     except KeyboardInterrupt as interruption:
         cause = "SIGTERM" if isinstance(interruption, Terminated) else "Ctrl-C (SIGINT)"
         log.warning("interrupted by %s after %d new episode(s); %d of %d planned are done", cause,
@@ -245,30 +237,8 @@ def execute(config: dict, method, digest: str, tasks: list, specs: list, out: Pa
                     len(specs))
         raise
     finally:
-        worker.close()
-        if store.path.exists():
-            print(summary_markdown(store.write_tables()), file=sys.stdout)
-            log.info("results: %s", out)
-    return 0
-
-
-def execute_on_ray(config: dict, digest: str, specs: list, out: Path, rerun_connect: str | None, store, plan: dict,
-                   progress: bool = True) -> int:
-    """``--executor ray``: the same run folder, its episodes played by ``--workers`` Ray actors (each builds its own
-    policy replica, so the folder is claimed before the episodes are handed out); this process alone writes."""
-    from simpler_scale.executors import ExecutorError, RunJob, execute_jobs
-    from simpler_scale.results import summary_markdown
-
-    run_folder.claim(out, config, digest, plan)
-    job = RunJob(config, digest, out, specs, rerun_connect)
-    try:
-        execute_jobs([job], executor="ray", workers=config["workers"], batch_size=config["batch_size"],
-                     ray_address=config["ray_address"], progress=progress,
-                     description=f"{config['policy']} {config['method']}")
-    except ExecutorError as error:
-        log.error("error: %s", error)
-        return 1
-    finally:
+        if holder is not None:
+            holder.close()
         if store.path.exists():
             print(summary_markdown(store.write_tables()), file=sys.stdout)
             log.info("results: %s", out)

@@ -23,7 +23,6 @@ import numpy as np
 from simpler_scale.attention import AttentionMapCapture
 from simpler_scale.methods import StepTrace
 from simpler_scale.recording import EpisodeRecorder
-from simpler_scale.results import ResultsStore
 from simpler_scale.steps import p_max_mean
 
 log = logging.getLogger("simpler_scale")
@@ -232,32 +231,3 @@ def _outcome(row: dict) -> dict:
     """The episode summary a recording ends with (the fields of ``envs.rollout.EpisodeOutcome``)."""
     keys = ("success", "first_success_step", "any_grasped", "any_consecutive_grasp", "steps", "sim_seconds")
     return {key: row[key] for key in keys}
-
-
-def run_local(specs: list[EpisodeSpec], *, worker: EpisodeWorker, config: dict, identity: RunIdentity,
-              store: ResultsStore, record: bool, rerun_connect: str | None, progress,
-              on_result: Callable[[EpisodeResult], None] | None = None) -> int:
-    """Plays the specs not yet in ``store`` in this process, ``worker.batch_size`` at a time per task; appends each
-    row (after ``on_result``, e.g. the per-step table) and returns how many episodes it ran."""
-    done = store.done_keys()
-    todo = [s for s in specs if s.key not in done]
-    if len(todo) < len(specs):
-        log.info("resuming: %d of %d episodes are already done", len(specs) - len(todo), len(specs))
-    progress.reset(total=len(todo))
-    finished = successes = 0
-    for batch in batches(todo, worker.batch_size):
-        for result in worker.play(batch, config=config, identity=identity, run_dir=store.run_dir, record=record,
-                                  rerun_connect=rerun_connect):
-            if on_result is not None:
-                on_result(result)
-            row, spec = result.row, result.spec
-            store.append(row)
-            finished += 1
-            successes += row["success"]
-            progress.update(1)
-            progress.set_postfix(success=f"{successes / finished:.0%}")
-            log.info("%s episode %d seed %d: %s, grasped=%s, %d steps, policy %.1fs, sim %.1fs%s",
-                     spec.task, spec.episode_id, spec.seed, "success" if row["success"] else "failure",
-                     row["any_grasped"], row["steps"], row["policy_seconds"], row["sim_seconds"],
-                     f", u_mean={row['u_mean']:.3f}" if row["u_mean"] is not None else "")
-    return finished

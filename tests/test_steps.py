@@ -163,7 +163,7 @@ WRITER = textwrap.dedent("""
                    for t in range(steps)]
         store.write(row, records)  # the driver's order: the steps, then the row
         results.append({**row, **dict.fromkeys(("config_hash", "success", "first_success_step", "any_grasped",
-                        "any_consecutive_grasp", "steps", "u_mean", "u_max", "gamma_mean", "p_max_mean",
+                        "any_consecutive_grasp", "steps", "model_calls", "u_mean", "u_max", "gamma_mean", "p_max_mean",
                         "decode_failures", "sim_seconds", "policy_seconds", "record_seconds", "asset_source")),
                         "success": False})
         print("done", episode_id, flush=True)

@@ -19,6 +19,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from tqdm.contrib.logging import logging_redirect_tqdm
+
 from simpler_scale.results import ResultsStore
 from simpler_scale.runner import EpisodeSpec, RunIdentity, batches, policy_settings
 from simpler_scale.steps import StepsStore
@@ -141,13 +143,14 @@ class Progress:
         self.bar.close()
 
 
-def run_in_process(jobs: list[RunJob], items: list[WorkItem], *, batch_size: int, progress: Progress) -> int:
-    """Plays ``items`` with one ``EpisodeWorker`` in this process, reloading the policy only when the checkpoint
-    changes; returns the number of episodes played."""
-    holder, played = WorkerHolder(batch_size), 0
+def run_in_process(jobs: list[RunJob], items: list[WorkItem], *, batch_size: int, progress: Progress,
+                   holder: WorkerHolder | None = None) -> int:
+    """Plays ``items`` with one ``EpisodeWorker`` in this process (``holder``'s, if one was loaded already),
+    reloading the policy only when the checkpoint changes; returns the number of episodes played."""
+    holder, played = holder or WorkerHolder(batch_size), 0
     try:
         for item in items:
-            for result in holder.play(jobs[item.job], item.specs, settings_key(jobs, item)):
+            for result in holder.play(jobs[item.job], item.specs):
                 jobs[item.job].record(result)
                 progress.update(result.row)
                 played += 1
@@ -166,17 +169,24 @@ class WorkerHolder:
         self.worker = None
         self.loaded: str | None = None
 
-    def play(self, job: RunJob, specs: tuple[EpisodeSpec, ...], key: str) -> list:
-        from envs.bridge import maniskill_assets
+    def load(self, job: RunJob):
+        """The ``EpisodeWorker`` for ``job``'s policy replica, built (or swapped in) when it is not the loaded one."""
         from simpler_scale.runner import EpisodeWorker
 
+        key = replica_key(job.config)
         if self.loaded != key:
             self.close()
             self.worker = EpisodeWorker(policy_settings(job.config), job.config["env"], self.batch_size)
             self.loaded = key
-        identity = job.identity(self.worker.policy.checkpoint, maniskill_assets().source)
-        return self.worker.play(list(specs), config=job.config, identity=identity, run_dir=job.run_dir,
-                                record=bool(job.config["record"]), rerun_connect=job.rerun_connect)
+        return self.worker
+
+    def play(self, job: RunJob, specs: tuple[EpisodeSpec, ...]) -> list:
+        from envs.bridge import maniskill_assets
+
+        worker = self.load(job)
+        identity = job.identity(worker.policy.checkpoint, maniskill_assets().source)
+        return worker.play(list(specs), config=job.config, identity=identity, run_dir=job.run_dir,
+                           record=bool(job.config["record"]), rerun_connect=job.rerun_connect)
 
     def close(self) -> None:
         if self.worker is not None:
@@ -185,22 +195,29 @@ class WorkerHolder:
 
 
 def execute_jobs(jobs: list[RunJob], *, executor: str = "local", workers: int = 1, batch_size: int = 1,
-                 ray_address: str | None = None, progress: bool = True, description: str = "episodes") -> int:
-    """Plays every pending episode of ``jobs`` with the chosen executor; returns how many were played."""
+                 ray_address: str | None = None, progress: bool = True, description: str = "episodes",
+                 holder: WorkerHolder | None = None) -> int:
+    """Plays every pending episode of ``jobs`` with the chosen executor; returns how many were played. ``holder``:
+    the local executor's worker, when the caller loaded it already (it is closed at the end)."""
     for job in jobs:
         done = len(job.specs) - len(job.pending())
         if done:
             log.info("%s: resuming, %d of %d episodes are already done", job.label, done, len(job.specs))
     items = plan_work(jobs, batch_size)
+    if not items:
+        log.info("nothing left to run: all %d episodes are already done", sum(len(job.specs) for job in jobs))
+        return 0
     bar = Progress(sum(len(item.specs) for item in items), enabled=progress, description=description,
                    eta_after=workers * batch_size)
-    try:
-        if executor == "ray":
-            from simpler_scale.executors.ray import RayExecutor
+    with logging_redirect_tqdm(loggers=[log]):  # log lines go above the bar, not glued to its end
+        try:
+            if executor == "ray":
+                from simpler_scale.executors.ray import RayExecutor
 
-            ray_executor = RayExecutor(workers=workers, batch_size=batch_size, address=ray_address,
-                                       gpus_per_worker=int(any(str(j.config["device"]).startswith("cuda") for j in jobs)))
-            return ray_executor.run(jobs, items, bar)
-        return run_in_process(jobs, items, batch_size=batch_size, progress=bar)
-    finally:
-        bar.close()
+                gpus = int(any(str(job.config["device"]).startswith("cuda") for job in jobs))
+                ray_executor = RayExecutor(workers=workers, batch_size=batch_size, address=ray_address,
+                                           gpus_per_worker=gpus)
+                return ray_executor.run(jobs, items, bar)
+            return run_in_process(jobs, items, batch_size=batch_size, progress=bar, holder=holder)
+        finally:
+            bar.close()

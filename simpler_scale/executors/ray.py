@@ -32,8 +32,8 @@ class EpisodeActor:
     def pid(self) -> int:
         return os.getpid()
 
-    def play(self, job: RunJob, specs: tuple, key: str) -> list:
-        return self.holder.play(job, specs, key)
+    def play(self, job: RunJob, specs: tuple) -> list:
+        return self.holder.play(job, specs)
 
 
 @dataclass
@@ -91,7 +91,7 @@ class RayExecutor:
                 slot = idle.pop(0)
                 item = take_next(queue, jobs, slot.loaded)
                 slot.loaded = settings_key(jobs, item)
-                running[slot.actor.play.remote(jobs[item.job], item.specs, slot.loaded)] = (slot, item)
+                running[slot.actor.play.remote(jobs[item.job], item.specs)] = (slot, item)
             [ready], _ = ray.wait(list(running), num_returns=1)
             slot, item = running.pop(ready)
             try:
