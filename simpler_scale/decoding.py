@@ -16,8 +16,28 @@ MIN_TEMPERATURE = 1e-3
 """Below this temperature sampling is numerically a one-hot: take the argmax instead (as the authors' code does)."""
 
 
+ARGMAX_BLOCK = 1024
+
+
 def greedy(logits: torch.Tensor) -> torch.Tensor:
-    return logits.argmax(-1)
+    """``logits.argmax(-1)``, index for index (the first maximum; NaN counts as the maximum), faster on wide CPU rows.
+
+    torch's CPU argmax is a scalar loop (~2 ns per entry: ~0.5 ms for one 257k-entry PaliGemma row) while ``amax``
+    vectorises (~0.1 ns), so wide rows take the block maxima, the first block holding the row maximum, and the
+    argmax inside that one block.
+    """
+    width = logits.shape[-1]
+    if logits.device.type != "cpu" or width < 2 * ARGMAX_BLOCK or logits.numel() < 16 * ARGMAX_BLOCK:
+        return logits.argmax(-1)
+    whole = width - width % ARGMAX_BLOCK
+    maxima = logits[..., :whole].unflatten(-1, (-1, ARGMAX_BLOCK)).amax(-1)
+    if whole < width:
+        maxima = torch.cat([maxima, logits[..., whole:].amax(-1, keepdim=True)], -1)
+    start = maxima.argmax(-1, keepdim=True) * ARGMAX_BLOCK
+    # The last block may be short: its clamped indices repeat the last entry after its real place, so the first
+    # maximum is still found where it is.
+    block = (start + torch.arange(ARGMAX_BLOCK, device=logits.device)).clamp_max(width - 1)
+    return (start + logits.gather(-1, block).argmax(-1, keepdim=True)).squeeze(-1)
 
 
 def _sample(logits: torch.Tensor, generator: Generators) -> torch.Tensor:

@@ -3,11 +3,13 @@
 A policy never implements a method. It writes its token loop once, for a batch of B episodes, as a
 ``generate(choose)`` callable that runs the vision tower and the LM and asks, at every generated position,
 
-    choose(positions, logits, vocabs, samples=None) -> ids
+    choose(positions, logits, vocabs, samples=None, greedy_ids=None) -> ids
 
 with one row of full-vocabulary ``logits`` (n, V) per sample still generating (``samples``: their indices in the
-batch, default all), each with its own ``position`` and ``VocabSlice``. A batch of per-episode methods decides γ for
-each sample's vision tower, the token of each row, and folds each episode's uncertainty afterwards:
+batch, default all), each with its own ``position`` and ``VocabSlice``; a loop that has already taken the rows'
+argmax (``simpler_scale.decoding.greedy``) passes it as ``greedy_ids`` so a 257k-entry row is not scanned twice.
+A batch of per-episode methods decides γ for each sample's vision tower, the token of each row, and folds each
+episode's uncertainty afterwards:
 
     tokens, traces = MethodBatch(methods).decode(generate, attention)      # one StepTrace per episode
     tokens, trace = method.decode(generate_one, attention)                 # one episode: choose(position, logits, vocab)
@@ -35,20 +37,20 @@ from typing import Any, ClassVar
 import torch
 
 from simpler_scale.attention import AttentionTemperature
-from simpler_scale.decoding import adaptive_temperature, sample_temperature, top_k_logits, top_p_logits
+from simpler_scale.decoding import adaptive_temperature, greedy, sample_temperature, top_k_logits, top_p_logits
 from simpler_scale.scale import AttentionController
 from simpler_scale.uncertainty import DEFAULT_EPS, NORMALIZED_METRICS, self_uncertainty
 from simpler_scale.vocab import VocabSlice
 
 Chooser = Callable[[int, torch.Tensor, VocabSlice | None], int]
 BatchChooser = Callable[..., list[int]]
-"""``choose(positions, logits (n, V), vocabs, samples=None) -> n ids`` (see the module docstring)."""
+"""``choose(positions, logits (n, V), vocabs, samples=None, greedy_ids=None) -> n ids`` (see the module docstring)."""
 
 
 def one_episode(choose: Chooser) -> BatchChooser:
     """A one-episode ``choose(position, logits (V,), vocab)`` asked by a batched token loop of one sample."""
 
-    def choose_batch(positions, logits, vocabs, samples=None):
+    def choose_batch(positions, logits, vocabs, samples=None, greedy_ids=None):
         if len(logits) != 1:
             raise ValueError(f"a one-episode chooser got a batch of {len(logits)}")
         return [choose(positions[0], logits[0], vocabs[0])]
@@ -211,37 +213,37 @@ class MethodBatch:
         method = self.method
 
         def choose(positions: Sequence[int], logits: torch.Tensor, vocabs: Sequence[VocabSlice | None],
-                   samples: Sequence[int] | None = None) -> list[int]:
-            samples = list(range(len(traces))) if samples is None else list(samples)
+                   samples: Sequence[int] | None = None, greedy_ids: Sequence[int] | None = None) -> list[int]:
+            samples = range(len(traces)) if samples is None else samples
             if logits.ndim != 2 or not len(positions) == len(vocabs) == len(samples) == len(logits):
                 raise ValueError(f"choose() takes one position, vocabulary slice and sample index per logits row "
                                  f"(n, V); got logits {tuple(logits.shape)}, {len(positions)} positions, "
                                  f"{len(vocabs)} slices, {len(samples)} samples")
-            tokens = logits.argmax(-1).tolist()
+            tokens = greedy(logits).tolist() if greedy_ids is None else list(greedy_ids)
             groups: dict[int, tuple[VocabSlice, list[int]]] = {}
             for row, vocab in enumerate(vocabs):
                 if vocab is not None:
                     groups.setdefault(id(vocab), (vocab, []))[1].append(row)
             for vocab, rows in groups.values():
-                restricted = vocab.restrict(logits if len(rows) == len(logits) else logits[rows])
-                u = self_uncertainty(restricted, method.eps)
-                wide = restricted.double()  # (validated by self_uncertainty above)
-                p_max = (wide.amax(-1) - torch.logsumexp(wide, -1)).exp()
+                every = len(rows) == len(logits)
+                restricted = vocab.restrict(logits if every else logits[rows])
+                wide = restricted.double()  # self_uncertainty evaluates in float64 anyway: convert once
+                u = self_uncertainty(wide, method.eps).to(torch.promote_types(logits.dtype, torch.float32))
+                p_max = (wide.amax(-1) - torch.logsumexp(wide, -1)).exp().tolist()
                 active = [method.is_active(positions[row]) for row in rows]
-                drawn = [i for i, a in enumerate(active) if sample and a]
-                taus: dict[int, float] = {}
+                taus: list[float | None] = [None] * len(rows)
+                drawn = [i for i, a in enumerate(active) if a] if sample else []
                 if drawn:
-                    subset = restricted[drawn] if len(drawn) < len(rows) else restricted
-                    tau = method._temperatures(subset, u[drawn] if len(drawn) < len(rows) else u)
+                    subset = restricted if len(drawn) == len(rows) else restricted[drawn]
+                    tau = method._temperatures(subset, u if len(drawn) == len(rows) else u[drawn])
                     generators = [self.methods[samples[rows[i]]].generator for i in drawn]
-                    picked = sample_temperature(method._filter(subset), tau, generators)
-                    for i, index, t in zip(drawn, picked.tolist(), tau.tolist(), strict=True):
-                        tokens[rows[i]] = int(vocab.to_vocab_id(index))
+                    picked = vocab.to_vocab_id(sample_temperature(method._filter(subset), tau, generators))
+                    for i, token, t in zip(drawn, picked.tolist(), tau.tolist(), strict=True):
+                        tokens[rows[i]] = token
                         taus[i] = t
-                for i, row in enumerate(rows):
+                for i, (row, u_i) in enumerate(zip(rows, u.tolist(), strict=True)):
                     traces[samples[row]].tokens.append(TokenTrace(
-                        positions[row], vocab.factor, tokens[row], float(u[i]), taus.get(i), active[i],
-                        float(p_max[i])))
+                        positions[row], vocab.factor, tokens[row], u_i, taus[i], active[i], p_max[i]))
             return tokens
 
         return choose

@@ -49,6 +49,7 @@ from simpler_scale.checkpoints import (
     resolve_dtype,
     weight_names,
 )
+from simpler_scale.decoding import greedy
 from simpler_scale.methods import BatchChooser, Chooser, DecodingMethod, Greedy, MethodBatch, StepTrace, one_episode
 from simpler_scale.types import Observation
 from simpler_scale.vocab import VocabSlice
@@ -214,7 +215,8 @@ class Pi0FastPolicy:
             fast_positions = [0] * batch
             running = list(range(batch))
             for step in range(self.config.max_decoding_steps):
-                tops = logits[running].argmax(-1).tolist()
+                rows = logits if len(running) == batch else logits[running]
+                tops = greedy(rows).tolist()
                 vocabs = []
                 for b, top in zip(running, tops, strict=True):
                     done = generated[b]
@@ -222,7 +224,7 @@ class Pi0FastPolicy:
                         and done == action_prefix[: len(done)] and top == action_prefix[len(done)]
                     vocabs.append(None if in_prefix or top in terminators else self.fast_slice)
                 positions = [fast_positions[b] for b in running]
-                tokens = choose(positions, logits[running], vocabs, running)
+                tokens = choose(positions, rows, vocabs, running, greedy_ids=tops)
                 for b, token, vocab in zip(running, tokens, vocabs, strict=True):
                     generated[b].append(token)
                     fast_positions[b] += vocab is not None

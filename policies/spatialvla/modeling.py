@@ -179,7 +179,9 @@ class SpatialVLAModel(nn.Module):
                              f"{image_features.shape[0] * image_features.shape[1]} features")
         embeddings = embeddings.masked_scatter(image_rows.unsqueeze(-1), image_features.to(embeddings.dtype))
         state = Generation(DynamicCache(config=self.config.text), padding)
-        return self._logits(embeddings, positions, padding.prefill_mask(embeddings.dtype), state.cache), state
+        # Without padding the mask would be all zeros: adding it to every (B, heads, L, L) score is pure cost.
+        mask = padding.prefill_mask(embeddings.dtype) if padding.any else None
+        return self._logits(embeddings, positions, mask, state.cache), state
 
     def decode_step(self, token_ids: Sequence[int], state: Generation) -> torch.Tensor:
         """Feeds one chosen token per sample through the cache (attending to everything before it but the

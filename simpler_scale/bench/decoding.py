@@ -7,7 +7,7 @@ Variants, run on the same drifting synthetic observations in interleaved rounds 
 drift and neighbours' load hit all alike):
 
 - ``plain``: the floor — the same model calls (image features, prefill, one decode step per token) in a minimal
-  loop with argmax only, plus the same processing and action decoding; no method layer.
+  loop with the same argmax (``simpler_scale.decoding.greedy``) only, plus the same processing and action decoding; no method layer.
 - ``greedy``, ``scale``, ``sampling``, ``topk``, ``topp``, ``two-step``: one model call through the core's method
   layer (``policy.act`` for SpatialVLA, whose every control step is a call; ``predict_chunk`` for π0-FAST, whose
   call serves ``execute_steps`` control steps), with the configs' paper settings.
@@ -16,7 +16,8 @@ drift and neighbours' load hit all alike):
   pays before its verifier.
 
 Reported: median (p10, p90) seconds per call, ratios to greedy and greedy / plain, the method layer's ``choose``
-cost per token (per batched position for best-of-N), tokens per call and peak memory (the process's peak RSS so
+cost per token (per batched position for best-of-N), tokens per call and peak memory; then ``choose`` alone on
+random logits with the real slice layouts (greedy and SCALE, B = 1 and 8), which the model's noise does not blur (the process's peak RSS so
 far on CPU; ``torch.cuda.max_memory_allocated`` per variant on CUDA).
 ``--size full`` builds the published architectures with random weights and stand-in tokenizers (see
 ``policies/*/full.py``): for timing only. ``--save`` writes the figures with the machine under ``benchmarks/``
@@ -44,8 +45,10 @@ import policies
 from policies.bridge_io import to_env_action
 from simpler_scale.checkpoints import DTYPES
 from simpler_scale.config import build_run_method, resolve
-from simpler_scale.methods import DecodingMethod
+from simpler_scale.decoding import greedy
+from simpler_scale.methods import DecodingMethod, MethodBatch, build_method
 from simpler_scale.types import Observation
+from simpler_scale.vocab import VocabSlice
 
 METHODS = ("greedy", "scale", "sampling", "topk", "topp", "two-step")
 SIZES = {"tiny": "tiny", "full": "random-full"}
@@ -103,9 +106,9 @@ class SpatialVLABench:
         pixels = processor.pixel_values(observation.image).to(policy.pixel_dtype)
         logits, state = model.prefill([processor.prompt_ids(observation.instruction)],
                                       model.image_features(pixels, processor.intrinsic))
-        ids = [int(logits[0].argmax())]
+        ids = [int(greedy(logits)[0])]
         while len(ids) < processor.num_action_tokens:
-            ids.append(int(model.decode_step(ids[-1:], state)[0].argmax()))
+            ids.append(int(greedy(model.decode_step(ids[-1:], state))[0]))
         to_env_action(policy.ensemblers[0].add(processor.decode_actions(ids)[1]))
         self.generated = len(ids)
 
@@ -137,14 +140,52 @@ class Pi0FastBench:
         image = model.embed_image(inputs.pixels)[0]
         text = model.embed_text(torch.tensor([prefix], device=policy.device))[0]
         logits, state = model.prefill([torch.cat([image, text.to(image.dtype)])])
-        ids = [int(logits[0].argmax())]
+        ids = [int(greedy(logits)[0])]
         while ids[-1] not in (policy.text.end_id, policy.text.eos_id) and len(ids) < policy.config.max_decoding_steps:
-            ids.append(int(model.extend(ids[-1:], state)[0].argmax()))
+            ids.append(int(greedy(model.extend(ids[-1:], state))[0]))
         policy.unnormalize(policy.decode_actions(ids))
         self.generated = len(ids)
 
 
 BENCHES = {"spatialvla": SpatialVLABench, "pi0fast": Pi0FastBench}
+
+CHOOSE_LAYOUTS = {
+    # (vocabulary size, the slices of one call's positions): SpatialVLA's tiny vocabulary ending in its 4096 / 4096 /
+    # 2-id factors (12 positions), PaliGemma's 257152 ids with 1024 or 2048 FAST ids before the 128 skipped ones.
+    "spatialvla": (8243, [VocabSlice(f, 8243 - stop, 8243 - start) for f, stop, start in
+                          (("translation", 8194, 4098), ("rotation", 4098, 2), ("gripper", 2, 0))] * 4),
+    "pi0fast-1024": (257152, [VocabSlice("fast", 257024 - 1024, 257024)] * 12),
+    "pi0fast-2048": (257152, [VocabSlice("fast", 257024 - 2048, 257024)] * 12),
+}
+
+
+def choose_cost(method: str, layout: str, batch: int, calls: int = 200) -> float:
+    """Seconds per position of ``MethodBatch``'s ``choose`` alone (B rows of random logits per position)."""
+    vocabulary, slices = CHOOSE_LAYOUTS[layout]
+    logits = 3 * torch.randn(batch, vocabulary, generator=torch.Generator().manual_seed(0))
+    methods = [build_method(method, sampled_positions=3) for _ in range(batch)]
+    for seed, m in enumerate(methods):
+        m.reset(seed)
+
+    def generate(choose) -> None:
+        for position, vocab in enumerate(slices):
+            choose([position] * batch, logits, [vocab] * batch)
+
+    decode = MethodBatch(methods).decode
+    decode(generate)  # warm-up
+    start = time.perf_counter()
+    for _ in range(calls):
+        decode(generate)
+    return (time.perf_counter() - start) / (calls * len(slices))
+
+
+def report_choose_costs(batches: tuple[int, ...] = (1, 8)) -> None:
+    """The method layer's per-token cost on realistic slices, free of the model's noise."""
+    print(f"\nchoose alone (µs per position; per sample-token in brackets), load average {os.getloadavg()[0]:.1f}:")
+    for layout in CHOOSE_LAYOUTS:
+        cells = [f"{method} B={b}: {(cost := choose_cost(method, layout, b)) * 1e6:.1f} ({cost / b * 1e6:.1f})"
+                 for method in ("greedy", "scale") for b in batches]
+        print(f"  {layout:<13} " + "   ".join(cells))
 
 
 def observations(count: int, policy: str, seed: int = 0) -> list[Observation]:
@@ -279,6 +320,7 @@ def main(argv: list[str] | None = None) -> int:
 
     figures = summarise(times, choose, tokens, memory)
     report(args, figures, build_seconds, build_memory)
+    report_choose_costs()
     if args.save:
         args.out.mkdir(parents=True, exist_ok=True)
         path = args.out / f"decoding-{args.policy}-{args.size}-{args.device}-{args.dtype}.json"
