@@ -32,7 +32,7 @@ def recorder(batch: int):
     """A greedy batch chooser keeping every sample's logits rows, and the rows it kept."""
     rows: list[list[torch.Tensor]] = [[] for _ in range(batch)]
 
-    def choose(positions, logits, vocabs, samples=None):
+    def choose(positions, logits, vocabs, samples=None, greedy_ids=None):
         for i, sample in enumerate(range(batch) if samples is None else samples):
             rows[sample].append(logits[i].clone())
         return logits.argmax(-1).tolist()

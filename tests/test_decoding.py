@@ -37,6 +37,21 @@ def test_cold_temperature_is_argmax():
     assert int(greedy(logits)) == 1
 
 
+@pytest.mark.parametrize("width", [8243, 257152, 4 * 1024])
+def test_greedy_is_torch_argmax_on_wide_rows(width):
+    """The block argmax takes the first maximum exactly as torch.argmax does: ties, a maximum in the short last
+    block or at the very end, whole-row ties, NaN (counted as the maximum) and a leading batch dimension."""
+    logits = torch.randn(8, width, generator=torch.Generator().manual_seed(width)).round(decimals=1)
+    logits[1, -1] = 9.0  # the last entry (in the clamped last block when the width is not a block multiple)
+    logits[2, [7, width // 2, width - 3]] = 9.0  # ties: the first wins
+    logits[3] = 0.0
+    logits[4, [width // 3, width - 2]] = math.nan
+    logits[5, 1024:2048] = 9.0  # a whole block ties
+    assert torch.equal(greedy(logits), logits.argmax(-1))
+    assert torch.equal(greedy(logits[:, None]), logits[:, None].argmax(-1))
+    assert int(greedy(logits[0])) == int(logits[0].argmax())
+
+
 def test_temperature_sampling_frequencies_follow_softmax():
     logits = torch.tensor([1.0, 0.0, -1.0, 0.5])
     counts = torch.bincount(draws(lambda g: sample_temperature(logits, 2.0, g), n=20000), minlength=4)
