@@ -25,8 +25,15 @@ import torch
 import torch.nn.functional as F
 from safetensors import safe_open
 from torch import nn
-from transformers import DynamicCache, Gemma2ForCausalLM, SiglipVisionModel, ZoeDepthForDepthEstimation
+from transformers import (
+    AttentionInterface,
+    DynamicCache,
+    Gemma2ForCausalLM,
+    SiglipVisionModel,
+    ZoeDepthForDepthEstimation,
+)
 from transformers.initialization import no_init_weights
+from transformers.models.gemma2.modeling_gemma2 import repeat_kv
 
 from policies.batching import Generation, LeftPadding
 from policies.spatialvla.configuration import SpatialVLAConfig
@@ -36,6 +43,7 @@ ZOE_INPUT_SIZE = 384  # the original resizes the padded image to 384×384 for Zo
 ZOE_PAD = 31  # reflect padding on each side before that resize: int(sqrt(224 / 2) * 3)
 SIGLIP_MEAN = SIGLIP_STD = ZOE_MEAN = ZOE_STD = 0.5
 
+SOFTCAPPED_ATTENTION = "simpler_scale_softcapped"
 SPATIAL_EMBEDDINGS = "spatial_embed_tokens.weight"
 KEY_MAP = (
     # (checkpoint prefix, our prefix); every checkpoint key must match exactly one row.
@@ -45,6 +53,30 @@ KEY_MAP = (
     ("vision_zoe_model.", "depth_model."),
     ("position_embedding_3d.position_embedding_head.", "ego3d.mlp."),
 )
+
+
+def softcapped_attention(module: nn.Module, query: torch.Tensor, key: torch.Tensor, value: torch.Tensor,
+                         attention_mask: torch.Tensor | None, dropout: float = 0.0, scaling: float | None = None,
+                         softcap: float | None = None, **kwargs: object) -> tuple[torch.Tensor, torch.Tensor]:
+    """transformers' Gemma2 eager attention, operation for operation (so bit-identical), on the scores in place.
+
+    The eager kernel is the only one with Gemma2's tanh soft-cap; its six element-wise passes each allocate a fresh
+    (B, heads, L, L) tensor, which at a batched 270-token prefill costs more than the arithmetic (~35% of the call).
+    """
+    if dropout and module.training:
+        raise ValueError("softcapped_attention is for inference (no dropout)")
+    groups = module.num_key_value_groups
+    keys, values = repeat_kv(key, groups), repeat_kv(value, groups)
+    scores = torch.matmul(query, keys.transpose(2, 3)).mul_(module.head_dim**-0.5 if scaling is None else scaling)
+    if softcap is not None:
+        scores.div_(softcap).tanh_().mul_(softcap)
+    if attention_mask is not None:
+        scores.add_(attention_mask)
+    weights = torch.softmax(scores, -1, dtype=torch.float32).to(query.dtype)
+    return torch.matmul(weights, values).transpose(1, 2).contiguous(), weights
+
+
+AttentionInterface.register(SOFTCAPPED_ATTENTION, softcapped_attention)
 
 
 class CheckpointMismatchError(CheckpointError):
@@ -83,6 +115,8 @@ class SpatialVLAModel(nn.Module):
         self.vision_tower = SiglipVisionModel(vision)
         self.projector = nn.Linear(vision.hidden_size, config.projection_dim)
         self.language_model = Gemma2ForCausalLM(text)
+        if text._attn_implementation == "eager":  # the same arithmetic without a fresh score tensor per operation
+            text._attn_implementation = SOFTCAPPED_ATTENTION
         self.depth_model = ZoeDepthForDepthEstimation(config.depth) if config.depth is not None else None
         self.ego3d = None
         if config.depth is not None:
