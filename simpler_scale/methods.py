@@ -96,6 +96,7 @@ class DecodingMethod:
     samples: ClassVar[bool] = False
     adapts_attention: ClassVar[bool] = False
     probes: ClassVar[bool] = False  # a greedy γ = 1 pass measures u_t before the executed pass (the oracle)
+    needs_uncertainty: ClassVar[bool] = False  # ``_temperatures`` reads u (the traces get it after the call anyway)
 
     def __init__(
         self,
@@ -139,7 +140,8 @@ class DecodingMethod:
         return logits
 
     def _temperatures(self, logits: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
-        """The (n,) sampling temperatures of slice logits (n, S) whose self-uncertainties are ``u``."""
+        """The (n,) sampling temperatures of slice logits (n, S) whose self-uncertainties are ``u`` (``None`` unless
+        ``needs_uncertainty``)."""
         raise NotImplementedError
 
     def decode(self, generate: Callable[[Chooser], Any], attention: AttentionTemperature | None = None
@@ -203,18 +205,22 @@ class MethodBatch:
     def _run(self, generate: Callable[[BatchChooser], Any], attention: AttentionTemperature | None,
              gammas: list[float], sample: bool) -> tuple[Any, list[StepTrace]]:
         traces = [StepTrace(gamma=g) for g in gammas]
-        chooser = self._chooser(traces, sample)
+        tracer = _Tracer(traces, self.method.eps)
+        chooser = self._chooser(tracer, sample)
         if attention is None:
-            return generate(chooser), traces
-        with attention.applied(gammas):
-            return generate(chooser), traces
+            result = generate(chooser)
+        else:
+            with attention.applied(gammas):
+                result = generate(chooser)
+        tracer.finish()
+        return result, traces
 
-    def _chooser(self, traces: list[StepTrace], sample: bool) -> BatchChooser:
+    def _chooser(self, tracer: _Tracer, sample: bool) -> BatchChooser:
         method = self.method
 
         def choose(positions: Sequence[int], logits: torch.Tensor, vocabs: Sequence[VocabSlice | None],
                    samples: Sequence[int] | None = None, greedy_ids: Sequence[int] | None = None) -> list[int]:
-            samples = range(len(traces)) if samples is None else samples
+            samples = range(len(tracer.traces)) if samples is None else samples
             if logits.ndim != 2 or not len(positions) == len(vocabs) == len(samples) == len(logits):
                 raise ValueError(f"choose() takes one position, vocabulary slice and sample index per logits row "
                                  f"(n, V); got logits {tuple(logits.shape)}, {len(positions)} positions, "
@@ -225,28 +231,56 @@ class MethodBatch:
                 if vocab is not None:
                     groups.setdefault(id(vocab), (vocab, []))[1].append(row)
             for vocab, rows in groups.values():
-                every = len(rows) == len(logits)
-                restricted = vocab.restrict(logits if every else logits[rows])
-                wide = restricted.double()  # self_uncertainty evaluates in float64 anyway: convert once
-                u = self_uncertainty(wide, method.eps).to(torch.promote_types(logits.dtype, torch.float32))
-                p_max = (wide.amax(-1) - torch.logsumexp(wide, -1)).exp().tolist()
+                restricted = vocab.restrict(logits if len(rows) == len(logits) else logits[rows])
                 active = [method.is_active(positions[row]) for row in rows]
                 taus: list[float | None] = [None] * len(rows)
                 drawn = [i for i, a in enumerate(active) if a] if sample else []
                 if drawn:
                     subset = restricted if len(drawn) == len(rows) else restricted[drawn]
-                    tau = method._temperatures(subset, u if len(drawn) == len(rows) else u[drawn])
+                    u = self_uncertainty(subset, method.eps) if method.needs_uncertainty else None
+                    tau = method._temperatures(subset, u)
                     generators = [self.methods[samples[rows[i]]].generator for i in drawn]
                     picked = vocab.to_vocab_id(sample_temperature(method._filter(subset), tau, generators))
                     for i, token, t in zip(drawn, picked.tolist(), tau.tolist(), strict=True):
                         tokens[rows[i]] = token
                         taus[i] = t
-                for i, (row, u_i) in enumerate(zip(rows, u.tolist(), strict=True)):
-                    traces[samples[row]].tokens.append(TokenTrace(
-                        positions[row], vocab.factor, tokens[row], u_i, taus[i], active[i], p_max[i]))
+                tracer.add(restricted, [(samples[row], positions[row], vocab.factor, tokens[row], taus[i], active[i])
+                                        for i, row in enumerate(rows)])
             return tokens
 
         return choose
+
+
+class _Tracer:
+    """One call's token traces. While the token loop runs it keeps a float64 copy of each traced row's slice logits;
+    ``finish`` evaluates u^k and p_max of every row of the call in one vectorised pass per slice width, so a greedy
+    position costs the loop one copy instead of the ~20 small tensor operations of the uncertainty."""
+
+    def __init__(self, traces: list[StepTrace], eps: float):
+        self.traces, self.eps = traces, eps
+        self.slices: list[tuple[torch.Tensor, torch.dtype]] = []  # (n, S) float64 slice logits, the input dtype
+        self.rows: list[list[tuple]] = []  # per slice: (sample, position, factor, token, tau, active) per row
+
+    def add(self, restricted: torch.Tensor, rows: list[tuple]) -> None:
+        self.slices.append((restricted.double(), restricted.dtype))  # self_uncertainty evaluates in float64 anyway
+        self.rows.append(rows)
+
+    def finish(self) -> None:
+        """Appends every kept row's TokenTrace, in the order the loop chose them."""
+        stats: list[tuple[list[float], list[float]]] = [([], [])] * len(self.slices)
+        groups: dict[tuple, list[int]] = {}
+        for index, (wide, dtype) in enumerate(self.slices):
+            groups.setdefault((wide.shape[-1], dtype), []).append(index)
+        for (_, dtype), indices in groups.items():
+            wide = torch.cat([self.slices[i][0] for i in indices])
+            u = self_uncertainty(wide, self.eps).to(torch.promote_types(dtype, torch.float32))
+            p_max = (wide.amax(-1) - torch.logsumexp(wide, -1)).exp()
+            sizes = [len(self.slices[i][0]) for i in indices]
+            for i, u_rows, p_rows in zip(indices, u.split(sizes), p_max.split(sizes), strict=True):
+                stats[i] = (u_rows.tolist(), p_rows.tolist())
+        for rows, (us, p_maxes) in zip(self.rows, stats, strict=True):
+            for (sample, position, factor, token, tau, active), u, p in zip(rows, us, p_maxes, strict=True):
+                self.traces[sample].tokens.append(TokenTrace(position, factor, token, u, tau, active, p))
 
 
 def _step_uncertainties(trace: StepTrace) -> list[float]:
@@ -268,7 +302,7 @@ class TemperatureSampling(DecodingMethod):
         super().__init__(**common)
 
     def _temperatures(self, logits, u):
-        return torch.full(u.shape, self.temperature, dtype=torch.float32)
+        return torch.full(logits.shape[:-1], self.temperature, dtype=torch.float32)
 
 
 class TopKSampling(TemperatureSampling):
@@ -303,6 +337,7 @@ class Scale(DecodingMethod):
     name = "scale"
     samples = True
     adapts_attention = True
+    needs_uncertainty = True
 
     def __init__(self, *, T0: float = 0.3, metric: str | None = None, **common: Any):
         if metric is not None and metric not in NORMALIZED_METRICS:
