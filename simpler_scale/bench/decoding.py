@@ -59,7 +59,10 @@ RESULTS_DIR = Path(__file__).resolve().parents[2] / "benchmarks"
 
 
 class ChooseTimer:
-    """Times every ``choose`` the method layer answers inside the policy's token loop (one pass, nothing re-run)."""
+    """Times every ``choose`` the method layer answers inside the policy's token loop (one pass, nothing re-run).
+
+    The traces' u^k and p_max are evaluated once after the loop (``MethodBatch``), so they are in the call's time
+    but not here; ``report_choose_costs`` times ``decode`` whole."""
 
     def __init__(self):
         self.seconds, self.tokens = 0.0, 0
@@ -160,7 +163,8 @@ CHOOSE_LAYOUTS = {
 
 
 def choose_cost(method: str, layout: str, batch: int, calls: int = 200) -> float:
-    """Seconds per position of ``MethodBatch``'s ``choose`` alone (B rows of random logits per position)."""
+    """Seconds per position of the method layer alone: ``MethodBatch.decode`` of a loop that only asks ``choose``
+    (B rows of random logits per position), the traces' after-loop pass included."""
     vocabulary, slices = CHOOSE_LAYOUTS[layout]
     logits = 3 * torch.randn(batch, vocabulary, generator=torch.Generator().manual_seed(0))
     methods = [build_method(method, sampled_positions=3) for _ in range(batch)]
