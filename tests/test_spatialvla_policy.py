@@ -13,7 +13,7 @@ from scipy.optimize import least_squares
 
 from policies.spatialvla import load
 from policies.spatialvla.configuration import SpatialVLAConfigError
-from policies.spatialvla.modeling import CheckpointMismatchError
+from policies.spatialvla.modeling import SOFTCAPPED_ATTENTION, CheckpointMismatchError
 from policies.spatialvla.processing import FACTORS, ROTATION_AXES, TRANSLATION_AXES, gaussian_bin_edges
 from policies.spatialvla.tiny import tiny_config_dict, tiny_tokenizer
 from simpler_scale.attention import AttentionTemperature
@@ -263,3 +263,27 @@ def test_sharded_checkpoint_loads_like_the_single_file(tmp_path):
     sharded, single = load(tmp_path).model.state_dict(), load(source).model.state_dict()
     assert sharded.keys() == single.keys()
     assert all(torch.equal(sharded[name], single[name]) for name in single)
+
+
+def test_in_place_softcapped_attention_is_bit_identical_to_eager(image):
+    """The Gemma2 attention the model registers (scores updated in place) gives exactly transformers' eager logits,
+    over a left-padded batch (mask added) and the cached decode steps."""
+    policy = load("tiny")
+    text = policy.model.language_model.config
+    assert text._attn_implementation == SOFTCAPPED_ATTENTION and text.attn_logit_softcapping
+    images = [image, np.roll(image, 40, axis=1)]
+    instructions = [INSTRUCTION, "put the spoon on the towel"]
+
+    def logits_rows():
+        rows = []
+
+        def choose(positions, logits, vocabs, samples=None, greedy_ids=None):
+            rows.append(logits.clone())
+            return logits.argmax(-1).tolist()
+
+        policy.batch_token_loop(images, instructions)(choose)
+        return torch.stack(rows)
+
+    ours = logits_rows()
+    text._attn_implementation = "eager"
+    assert torch.equal(ours, logits_rows())
