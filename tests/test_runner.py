@@ -78,11 +78,6 @@ def play_both_ways(policy: str, method: str, batch_size: int, task: str = "carro
 
 
 @pytest.mark.sim
-def test_a_batch_of_two_gives_the_rows_of_one_at_a_time():
-    assert_rows_equal(*play_both_ways("spatialvla", "scale", batch_size=2))
-
-
-@pytest.mark.sim
 @pytest.mark.slow
 @pytest.mark.parametrize("policy", ["spatialvla", "pi0fast"])
 @pytest.mark.parametrize("method", ["greedy", "scale", "sampling"])

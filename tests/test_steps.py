@@ -202,23 +202,15 @@ def test_kill_9_at_any_moment_leaves_a_readable_table_and_resume_gives_each_step
 
 
 @pytest.mark.sim
-@pytest.mark.slow
 def test_the_steps_of_an_episode_do_not_depend_on_the_batch_size(tmp_path):
-    """Tiny SpatialVLA with SCALE on two carrot episodes, played in one batch of 2 and one at a time."""
-    from simpler_scale.runner import EpisodeSpec, EpisodeWorker, RunIdentity, policy_settings
+    """Tiny SpatialVLA with SCALE on two carrot episodes, one at a time and as one batch of 2: the same rows and the
+    same step tables."""
+    from tests.test_runner import assert_rows_equal, play_both_ways
 
-    config = {**resolve("spatialvla"), "checkpoint": "tiny", "method": "scale"}
-    identity = RunIdentity(policy="spatialvla", checkpoint="tiny", method="scale", config_hash="test",
-                           asset_source="test")
-    specs = [EpisodeSpec("carrot", 0, 0), EpisodeSpec("carrot", 1, 0)]
+    sequential, batched = play_both_ways("spatialvla", "scale", batch_size=2)
+    assert_rows_equal(sequential, batched)
     tables = {}
-    for batch_size in (2, 1):
-        worker = EpisodeWorker(policy_settings(config), config["env"], batch_size=batch_size)
-        try:
-            results = [r for start in range(0, 2, batch_size) for r in worker.play(
-                specs[start:start + batch_size], config=config, identity=identity, run_dir=None, record=False)]
-        finally:
-            worker.close()
+    for batch_size, results in ((1, sequential), (2, batched)):
         store = StepsStore(tmp_path / f"b{batch_size}", done=[])
         for result in results:
             store.write(result.row, result.steps)
