@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import multiprocessing
+import os
 import time
 import traceback
 from collections.abc import Sequence
@@ -62,6 +63,12 @@ class SerialEnvs:
         self.envs = []
 
 
+WORKER_THREADS = ("LP_NUM_THREADS", "OMP_NUM_THREADS")
+"""One thread each for lavapipe's rasteriser and torch in a worker process: B workers already use every core, and a
+renderer per worker that spreads over all of them made B = 4 on 2 cores no faster than one env in process (measured:
+4 workers 61.7 vs 24.7 ms per episode-step). A variable the user set is left alone."""
+
+
 class EnvWorkerError(RuntimeError):
     """A worker process failed or died; the message names the episode it was playing."""
 
@@ -69,6 +76,8 @@ class EnvWorkerError(RuntimeError):
 def _serve(connection, task_name: str, settings: dict) -> None:
     """A worker process: one BridgeEnv, driven by ("reset", (episode_id, seed)) / ("step", action) / ("close",)."""
     env = None
+    for variable in WORKER_THREADS:  # before the renderer and torch start their thread pools
+        os.environ.setdefault(variable, "1")
     try:
         env = make_env(task_name, **settings)
         connection.send(("ok", None))
