@@ -62,6 +62,18 @@ def require_file(path: Path, what: str) -> Path:
     return path
 
 
+def read_tokenizer(path: Path, what: str):
+    """A ``tokenizers`` file of a checkpoint (``what`` names it in the error); missing or unreadable is one
+    ``CheckpointFileError`` naming the file."""
+    from tokenizers import Tokenizer
+
+    require_file(path, what)
+    try:
+        return Tokenizer.from_file(str(path))
+    except Exception as error:  # the tokenizers library raises a bare Exception for unreadable files
+        raise CheckpointFileError(f"{path} is not a readable tokenizers file ({error})") from None
+
+
 def check_safetensors(path: Path) -> dict[str, tuple[int, ...]]:
     """Tensor name → shape from a safetensors header, after checking that the file is complete.
 

@@ -23,6 +23,7 @@ from simpler_scale.checkpoints import (
     CheckpointFileError,
     check_safetensors,
     read_json_object,
+    read_tokenizer,
     require_file,
 )
 
@@ -87,11 +88,8 @@ class TextTokenizer:
 
     @classmethod
     def from_folder(cls, folder: Path) -> TextTokenizer:
-        path = require_file(folder / "tokenizer.json", "the PaliGemma text tokenizer (tokenizer.json)")
-        try:
-            tokenizer = Tokenizer.from_file(str(path))
-        except Exception as error:  # the tokenizers library raises a bare Exception for unreadable files
-            raise CheckpointFileError(f"{path} is not a readable tokenizers file ({error})") from None
+        path = folder / "tokenizer.json"
+        tokenizer = read_tokenizer(path, "the PaliGemma text tokenizer (tokenizer.json)")
         try:
             return cls(tokenizer)
         except ValueError as error:

@@ -19,7 +19,7 @@ import torch
 from scipy.stats import norm
 from tokenizers import Tokenizer
 
-from simpler_scale.checkpoints import CheckpointError, read_json_object, require_file
+from simpler_scale.checkpoints import CheckpointError, read_json_object, read_tokenizer
 from simpler_scale.vocab import VocabSlice
 
 IMAGE_TOKEN = "<image>"
@@ -210,11 +210,7 @@ class SpatialVLAProcessor:
         for path, absent in ((processor_path, missing), (image_path, missing_image)):
             if absent:
                 raise SpatialVLAProcessorError(f"{path} lacks {', '.join(absent)}")
-        tokenizer_path = require_file(folder / "tokenizer.json", "the SpatialVLA tokenizer.json")
-        try:
-            tokenizer = Tokenizer.from_file(str(tokenizer_path))
-        except Exception as error:  # the tokenizers library raises a bare Exception for unreadable files
-            raise SpatialVLAProcessorError(f"{tokenizer_path} is not a readable tokenizers file ({error})") from None
+        tokenizer = read_tokenizer(folder / "tokenizer.json", "the SpatialVLA tokenizer.json")
         try:
             return cls.from_parts(tokenizer, processor, image, bos_token_id=bos_token_id, unnorm_key=unnorm_key)
         except SpatialVLAProcessorError as error:
