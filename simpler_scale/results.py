@@ -82,7 +82,7 @@ def _plain(value: Any) -> Any:
     return value
 
 
-def _write_atomically(path: Path, write: Callable[[Path], None]) -> None:
+def write_atomically(path: Path, write: Callable[[Path], None]) -> None:
     """Writes via ``write(temp_path)`` in the same folder, fsyncs, then renames over ``path``.
 
     The temp name is unique per process and thread; it is created by ``write`` itself, so the file gets the usual
@@ -95,6 +95,15 @@ def _write_atomically(path: Path, write: Callable[[Path], None]) -> None:
         os.replace(temp_path, path)
     finally:
         temp_path.unlink(missing_ok=True)
+
+
+def fsync_folder(folder: Path) -> None:
+    """Makes the folder's entries (a created or renamed file) durable."""
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 class DuplicateEpisodeError(ValueError):
@@ -147,11 +156,7 @@ class ResultsStore:
             os.close(fd)
         self._held.add(key)
         if created:
-            dir_fd = os.open(self.run_dir, os.O_RDONLY)
-            try:
-                os.fsync(dir_fd)  # make the new file's directory entry durable too
-            finally:
-                os.close(dir_fd)
+            fsync_folder(self.run_dir)  # make the new file's directory entry durable too
 
     def rows(self) -> list[dict[str, Any]]:
         """Every finished row in file order; a torn tail or an unreadable line is skipped (counted in ``torn_lines``)."""
@@ -191,10 +196,10 @@ class ResultsStore:
         frame = self.frame()
         summary = summarize(frame)
         self.run_dir.mkdir(parents=True, exist_ok=True)
-        _write_atomically(self.run_dir / PARQUET_FILE, lambda p: pq.write_table(parquet_table(frame), p))
-        _write_atomically(self.run_dir / SUMMARY_CSV, lambda p: summary.to_csv(p, index=False))
+        write_atomically(self.run_dir / PARQUET_FILE, lambda p: pq.write_table(parquet_table(frame), p))
+        write_atomically(self.run_dir / SUMMARY_CSV, lambda p: summary.to_csv(p, index=False))
         markdown = summary_markdown(summary)
-        _write_atomically(self.run_dir / SUMMARY_MARKDOWN, lambda p: p.write_text(markdown + "\n"))
+        write_atomically(self.run_dir / SUMMARY_MARKDOWN, lambda p: p.write_text(markdown + "\n"))
         return summary
 
 

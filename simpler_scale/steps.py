@@ -21,7 +21,6 @@ skip, so ``pd.read_parquet(run / "steps.parquet")`` reads a valid table at any m
 
 from __future__ import annotations
 
-import os
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -31,6 +30,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from simpler_scale.results import fsync_folder, write_atomically
 from simpler_scale.types import ACTION_COMPONENTS
 
 if TYPE_CHECKING:  # for annotations only: the analysis reads the table without importing torch
@@ -101,14 +101,6 @@ def part_name(task: str, episode_id: int, seed: int) -> str:
     return f"{task}_episode{int(episode_id):03d}_seed{int(seed)}.parquet"
 
 
-def _fsync_folder(folder: Path) -> None:
-    fd = os.open(folder, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 class StepsStore:
     """The writer of a run folder's ``steps.parquet`` (see the module docstring for the crash-safety contract).
 
@@ -126,15 +118,8 @@ class StepsStore:
     def write(self, episode: Mapping[str, Any], steps: Sequence[StepRecord]) -> Path:
         """Writes one finished episode's steps durably; call it before appending the episode's row."""
         path = self.folder / part_name(episode["task"], episode["episode_id"], episode["seed"])
-        temp_path = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        try:
-            pq.write_table(step_table(episode, steps), temp_path)
-            with open(temp_path, "rb") as handle:
-                os.fsync(handle.fileno())
-            os.replace(temp_path, path)
-        finally:
-            temp_path.unlink(missing_ok=True)
-        _fsync_folder(self.folder)
+        write_atomically(path, lambda temp_path: pq.write_table(step_table(episode, steps), temp_path))
+        fsync_folder(self.folder)
         return path
 
 
