@@ -154,6 +154,19 @@ def _error_bars(below, above) -> np.ndarray:
     return np.clip(np.nan_to_num(np.asarray([below, above], dtype=float), nan=0.0), 0.0, None)
 
 
+def success_rates(outcomes: list[pd.Series]) -> tuple[list[float], np.ndarray]:
+    """Each outcome series' success rate (%) and its Wilson 95 % interval as matplotlib's (2, N) ``yerr``."""
+    rates, below, above = [], [], []
+    for series in outcomes:
+        series = series.astype(bool)
+        low, high = wilson_interval(int(series.sum()), len(series))
+        rate = series.mean() if len(series) else math.nan
+        rates.append(100 * rate)
+        below.append(100 * (rate - low))
+        above.append(100 * (high - rate))
+    return rates, _error_bars(below, above)
+
+
 def plot(runs: list[Run], differences: pd.DataFrame, path: Path) -> None:
     """Grouped bars of each run's per-task success rate (Wilson 95 % CI), and the paired differences vs the baseline."""
     import matplotlib
@@ -167,17 +180,9 @@ def plot(runs: list[Run], differences: pd.DataFrame, path: Path) -> None:
     width = 0.8 / len(runs)
     rates_axis = axes[0][0]
     for index, run in enumerate(runs):
-        rates, low_err, high_err = [], [], []
-        for task in tasks:
-            outcomes = run.frame.loc[run.frame["task"] == task, "success"].astype(bool)
-            low, high = wilson_interval(int(outcomes.sum()), len(outcomes))
-            rate = outcomes.mean() if len(outcomes) else math.nan
-            rates.append(100 * rate)
-            low_err.append(100 * (rate - low))
-            high_err.append(100 * (high - rate))
+        rates, errors = success_rates([run.frame.loc[run.frame["task"] == task, "success"] for task in tasks])
         positions = [t + (index - (len(runs) - 1) / 2) * width for t in range(len(tasks))]
-        rates_axis.bar(positions, rates, width, yerr=_error_bars(low_err, high_err), capsize=3, label=run.label,
-                       color=f"C{index}")
+        rates_axis.bar(positions, rates, width, yerr=errors, capsize=3, label=run.label, color=f"C{index}")
     rates_axis.set_xticks(range(len(tasks)), tasks)
     rates_axis.set_ylim(0, 100)
     rates_axis.set_ylabel("success rate (%), Wilson 95 % CI")

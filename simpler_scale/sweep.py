@@ -19,7 +19,6 @@ import argparse
 import contextlib
 import json
 import logging
-import math
 import sys
 from dataclasses import dataclass
 from pathlib import Path
@@ -292,7 +291,7 @@ def plot_table(planned: list[PlannedRun], path: Path) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from simpler_scale.compare import wilson_interval
+    from simpler_scale.compare import success_rates
     from simpler_scale.results import AVERAGE, ordered_tasks
 
     frames = {id(p): p.job.store.frame() for p in planned}
@@ -306,14 +305,8 @@ def plot_table(planned: list[PlannedRun], path: Path) -> None:
         labels, width = [*tasks, AVERAGE], 0.8 / len(runs)
         for index, run in enumerate(runs):
             frame = frames[id(run)]
-            rates, errors = [], [[], []]
-            for label in labels:
-                outcomes = frame["success"] if label == AVERAGE else frame.loc[frame["task"] == label, "success"]
-                low, high = wilson_interval(int(outcomes.sum()), len(outcomes))
-                rate = outcomes.mean() if len(outcomes) else math.nan
-                rates.append(100 * rate)
-                errors[0].append(100 * (rate - low))
-                errors[1].append(100 * (high - rate))
+            rates, errors = success_rates([frame["success"] if label == AVERAGE
+                                           else frame.loc[frame["task"] == label, "success"] for label in labels])
             positions = [t + (index - (len(runs) - 1) / 2) * width for t in range(len(labels))]
             axis.bar(positions, rates, width, yerr=errors, capsize=3, color=f"C{index}",
                      label=run.method if run.method == GREEDY else f"+ {run.method}")
