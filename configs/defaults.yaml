@@ -1,5 +1,5 @@
 # Run settings shared by every backbone; a backbone's YAML and then --config / --set / the CLI flags override them.
-# Every value is validated (simpler_scale/config.py) before any env or model is built.
+# Every value is validated (simpler_scale/evaluation/config.py) before any env or model is built.
 method: greedy              # a decoding method (--method); see the README's method table
 tasks: [spoon, carrot, cube, eggplant]   # short names or env ids, each once; "all"
 episodes: "0:24"            # SIMPLER's 24 setups per task; "all" covers eggplant's 64

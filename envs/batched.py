@@ -22,7 +22,7 @@ import numpy as np
 from envs.bridge import BridgeEnv, StepInfo, make_env
 from envs.frames import axis_angle_to_controller_euler
 from envs.tasks import Task, get_task
-from simpler_scale.types import Observation
+from simpler_scale.core.types import Observation
 
 
 class SerialEnvs:

@@ -20,7 +20,7 @@ from envs.assets import AssetDir, identify, missing_files, resolve_asset_dir
 from envs.frames import axis_angle_to_controller_euler, bridge_state, gripper_opening, pose_in_frame
 from envs.tasks import Task, get_task
 from envs.vulkan import explained_render_failures
-from simpler_scale.types import Observation
+from simpler_scale.core.types import Observation
 
 CONTROL_MODE = "arm_pd_ee_target_delta_pose_align2_gripper_pd_joint_pos"
 OBS_MODE = "rgb+segmentation"  # the only mode the Bridge envs support; the segmentation drives the green screen

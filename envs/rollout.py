@@ -13,7 +13,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from envs.bridge import BridgeEnv, StepInfo
-from simpler_scale.types import Observation
+from simpler_scale.core.types import Observation
 
 StepCallback = Callable[[int, Observation, np.ndarray, Observation, StepInfo], None]
 

@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from simpler_scale.results import (
+from simpler_scale.results.episodes import (
     EPISODE_KEY,
     EPISODES_FILE,
     GROUP_COLUMNS,

@@ -19,8 +19,9 @@ import signal
 import sys
 from pathlib import Path
 
-from simpler_scale import run_folder
-from simpler_scale.config import (
+from simpler_scale.core.methods import MethodError, method_names
+from simpler_scale.evaluation import run_folder
+from simpler_scale.evaluation.config import (
     ConfigError,
     available_policies,
     build_run_method,
@@ -28,8 +29,7 @@ from simpler_scale.config import (
     resolve,
     resolve_checkpoint_alias,
 )
-from simpler_scale.methods import MethodError, method_names
-from simpler_scale.recording import DEFAULT_VIEWER_URL
+from simpler_scale.evaluation.recording import DEFAULT_VIEWER_URL
 
 log = logging.getLogger("simpler_scale")
 
@@ -120,7 +120,7 @@ def _check_viewer(address: str | None, record: bool) -> None:
     """Without --record a live viewer is the only sink: it must be listening now, not after the model loaded."""
     if address is None:
         return
-    from simpler_scale.recording import viewer_reachable, viewer_url
+    from simpler_scale.evaluation.recording import viewer_reachable, viewer_url
 
     try:
         url = viewer_url(address)
@@ -176,7 +176,7 @@ def _loading_errors() -> tuple[type[Exception], ...]:
     option, an MS_ASSET_DIR without the assets)."""
     import policies
     from envs.assets import AssetsNotFoundError
-    from simpler_scale.checkpoints import CheckpointError
+    from policies.checkpoints import CheckpointError
 
     return CheckpointError, policies.PolicyOptionError, AssetsNotFoundError
 
@@ -188,8 +188,8 @@ def _run(args: argparse.Namespace, argv: list[str]) -> int:
     _check_viewer(args.rerun_connect, bool(config["record"]))
 
     import envs
-    from simpler_scale.results import ResultsStore
-    from simpler_scale.runner import plan_episodes
+    from simpler_scale.evaluation.worker import plan_episodes
+    from simpler_scale.results.episodes import ResultsStore
 
     tasks = [envs.get_task(name) for name in config["tasks"]]
     specs = plan_episodes(tasks, config["episodes"], config["seeds"], envs.parse_episodes)
@@ -212,8 +212,8 @@ def execute(config: dict, digest: str, specs: list, out: Path, rerun_connect: st
     whose policy then fails to load holds no episode, so the corrected command claims it anew)."""
     from envs.batched import EnvWorkerError
     from envs.bridge import maniskill_assets
-    from simpler_scale.executors import ExecutorError, RunJob, WorkerHolder, execute_jobs
-    from simpler_scale.results import summary_markdown
+    from simpler_scale.evaluation.executors import ExecutorError, RunJob, WorkerHolder, execute_jobs
+    from simpler_scale.results.episodes import summary_markdown
 
     log.info("assets: %s", maniskill_assets().source)
     job = RunJob(config, digest, out, specs, rerun_connect)

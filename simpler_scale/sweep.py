@@ -28,8 +28,8 @@ import pandas as pd
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from simpler_scale.config import ConfigError, available_policies
-from simpler_scale.methods import MethodError
+from simpler_scale.core.methods import MethodError
+from simpler_scale.evaluation.config import ConfigError, available_policies
 
 log = logging.getLogger("simpler_scale")
 
@@ -153,10 +153,11 @@ def run_arguments(sweep: SweepFile, entry: SweepRun, method: str, out: Path) -> 
 def plan_runs(sweep: SweepFile, out: Path) -> list[PlannedRun]:
     """Resolves every run of the grid exactly as ``run`` would: config, hash, episodes (nothing is written)."""
     import envs
-    from simpler_scale import run, run_folder
-    from simpler_scale.config import build_run_method, config_hash
-    from simpler_scale.executors import RunJob
-    from simpler_scale.runner import plan_episodes
+    from simpler_scale import run
+    from simpler_scale.evaluation import run_folder
+    from simpler_scale.evaluation.config import build_run_method, config_hash
+    from simpler_scale.evaluation.executors import RunJob
+    from simpler_scale.evaluation.worker import plan_episodes
 
     planned = []
     for index, entry in enumerate(sweep.runs):
@@ -181,7 +182,7 @@ def claim_folders(planned: list[PlannedRun], locks: contextlib.ExitStack) -> Non
     claim with the covered plan). A folder that holds episodes of another configuration, or that another process
     is writing, is refused before any folder is claimed or any episode played."""
     import envs
-    from simpler_scale import run_folder
+    from simpler_scale.evaluation import run_folder
 
     plans = []
     for run_ in planned:
@@ -214,7 +215,7 @@ def _episode_log(job) -> logging.Logger:
 def sweep_table(planned: list[PlannedRun]) -> pd.DataFrame:
     """The paper's Table 3 layout: per block the greedy row, then "+ method" rows; mean ± sample std over seeds
     (``results.summarize`` of each run folder)."""
-    from simpler_scale.results import summarize
+    from simpler_scale.results.episodes import summarize
 
     rows = []
     for block in dict.fromkeys(p.block for p in planned):
@@ -230,7 +231,7 @@ def sweep_table(planned: list[PlannedRun]) -> pd.DataFrame:
 
 
 def table_markdown(table: pd.DataFrame) -> str:
-    from simpler_scale.results import AVERAGE, _cell, ordered_tasks
+    from simpler_scale.results.episodes import AVERAGE, _cell, ordered_tasks
 
     tasks = ordered_tasks(c for c in table.columns if f"{c}_std" in table.columns and c != AVERAGE
                           and not c.startswith("any_step_"))
@@ -292,7 +293,7 @@ def plot_table(planned: list[PlannedRun], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     from simpler_scale.compare import success_rates
-    from simpler_scale.results import AVERAGE, ordered_tasks
+    from simpler_scale.results.episodes import AVERAGE, ordered_tasks
 
     frames = {id(p): p.job.store.frame() for p in planned}
     blocks = [b for b in dict.fromkeys(p.block for p in planned) if any(len(frames[id(p)]) for p in planned
@@ -393,8 +394,8 @@ def _play(args: argparse.Namespace, sweep: SweepFile, planned: list[PlannedRun],
     for run in planned:
         run.job.episode_log = _episode_log(run.job)
     from policies import PolicyOptionError
-    from simpler_scale.checkpoints import CheckpointError
-    from simpler_scale.executors import ExecutorError, execute_jobs
+    from policies.checkpoints import CheckpointError
+    from simpler_scale.evaluation.executors import ExecutorError, execute_jobs
 
     try:
         execute_jobs([p.job for p in planned], executor=args.executor, workers=args.workers,

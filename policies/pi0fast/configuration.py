@@ -38,7 +38,7 @@ from pathlib import Path
 
 from transformers import GemmaConfig, PaliGemmaConfig, SiglipVisionConfig
 
-from simpler_scale.checkpoints import CheckpointError, read_json_object
+from policies.checkpoints import CheckpointError, read_json_object
 
 logger = logging.getLogger(__name__)
 

@@ -11,12 +11,7 @@ from pathlib import Path
 
 import torch
 
-from policies.pi0fast.configuration import check_config_kind, read_config
-from policies.pi0fast.fast_tokenizer import FASTTokenizer
-from policies.pi0fast.modeling import Pi0FastModel, checkpoint_tensors, load_weights
-from policies.pi0fast.policy import DEFAULT_CHECKPOINT, Pi0FastPolicy
-from policies.pi0fast.processing import PIPELINE_FILES, Normalizer, TextTokenizer
-from simpler_scale.checkpoints import (
+from policies.checkpoints import (
     TOKENIZER_FILES,
     CheckpointError,
     read_json_object,
@@ -24,6 +19,11 @@ from simpler_scale.checkpoints import (
     resolve_dtype,
     weight_names,
 )
+from policies.pi0fast.configuration import check_config_kind, read_config
+from policies.pi0fast.fast_tokenizer import FASTTokenizer
+from policies.pi0fast.modeling import Pi0FastModel, checkpoint_tensors, load_weights
+from policies.pi0fast.policy import DEFAULT_CHECKPOINT, Pi0FastPolicy
+from policies.pi0fast.processing import PIPELINE_FILES, Normalizer, TextTokenizer
 
 logger = logging.getLogger(__name__)
 

@@ -24,8 +24,8 @@ from transformers import DynamicCache, PaliGemmaForConditionalGeneration
 from transformers.initialization import no_init_weights
 
 from policies.batching import Generation, LeftPadding
+from policies.checkpoints import CheckpointError, check_safetensors, weight_files
 from policies.pi0fast.configuration import LEROBOT_WEIGHT_PREFIXES, Pi0FastConfig
-from simpler_scale.checkpoints import CheckpointError, check_safetensors, weight_files
 
 logger = logging.getLogger(__name__)
 

@@ -38,11 +38,19 @@ from policies.pi0fast.processing import (
     image_pixels,
     prompt_text,
 )
-from simpler_scale.attention import AttentionTemperature
-from simpler_scale.decoding import greedy
-from simpler_scale.methods import BatchChooser, Chooser, DecodingMethod, Greedy, MethodBatch, StepTrace, one_episode
-from simpler_scale.types import Observation
-from simpler_scale.vocab import VocabSlice
+from simpler_scale.core.attention import AttentionTemperature
+from simpler_scale.core.decoding import greedy
+from simpler_scale.core.methods import (
+    BatchChooser,
+    Chooser,
+    DecodingMethod,
+    Greedy,
+    MethodBatch,
+    StepTrace,
+    one_episode,
+)
+from simpler_scale.core.types import Observation
+from simpler_scale.core.vocab import VocabSlice
 
 logger = logging.getLogger(__name__)
 

@@ -17,8 +17,7 @@ import torch
 from safetensors.torch import load_file
 from tokenizers import Tokenizer
 
-from policies.pi0fast.configuration import NORMALIZATION_MODES
-from simpler_scale.checkpoints import (
+from policies.checkpoints import (
     CheckpointError,
     CheckpointFileError,
     check_safetensors,
@@ -26,6 +25,7 @@ from simpler_scale.checkpoints import (
     read_tokenizer,
     require_file,
 )
+from policies.pi0fast.configuration import NORMALIZATION_MODES
 
 logger = logging.getLogger(__name__)
 

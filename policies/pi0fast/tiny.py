@@ -18,12 +18,12 @@ import numpy as np
 import torch
 from tokenizers import Tokenizer, models, normalizers
 
+from policies.checkpoints import resolve_dtype
 from policies.pi0fast.configuration import TEXT_VARIANTS, VISION_VARIANTS, Pi0FastConfig, paligemma_config
 from policies.pi0fast.fast_tokenizer import FASTTokenizer
 from policies.pi0fast.modeling import Pi0FastModel
 from policies.pi0fast.policy import Pi0FastPolicy
 from policies.pi0fast.processing import ACTION_KEY, STATE_KEY, Normalizer, TextTokenizer
-from simpler_scale.checkpoints import resolve_dtype
 
 CHECKPOINT = "tiny"
 TINY_WORDS = ("Task", "State", "Action", "pick", "up", "put", "the", "on", "in", "into", "of", "spoon", "towel",

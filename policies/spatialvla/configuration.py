@@ -12,7 +12,7 @@ from typing import Any
 
 from transformers import Gemma2Config, SiglipVisionConfig, ZoeDepthConfig
 
-from simpler_scale.checkpoints import CheckpointError, read_json_object
+from policies.checkpoints import CheckpointError, read_json_object
 
 MODEL_TYPE = "spatialvla"
 

@@ -10,11 +10,11 @@ from pathlib import Path
 
 import torch
 
+from policies.checkpoints import resolve_checkpoint, resolve_dtype, weight_files, weight_names
 from policies.spatialvla.configuration import read_config
 from policies.spatialvla.modeling import build_model, load_weights
 from policies.spatialvla.policy import DEFAULT_CHECKPOINT, SpatialVLAPolicy
 from policies.spatialvla.processing import DEFAULT_UNNORM_KEY, SpatialVLAProcessor
-from simpler_scale.checkpoints import resolve_checkpoint, resolve_dtype, weight_files, weight_names
 
 
 def load(checkpoint: str | Path = DEFAULT_CHECKPOINT, device: str | torch.device = "cpu",

@@ -36,8 +36,8 @@ from transformers.initialization import no_init_weights
 from transformers.models.gemma2.modeling_gemma2 import repeat_kv
 
 from policies.batching import Generation, LeftPadding
+from policies.checkpoints import CheckpointError, weight_files
 from policies.spatialvla.configuration import SpatialVLAConfig
-from simpler_scale.checkpoints import CheckpointError, weight_files
 
 ZOE_INPUT_SIZE = 384  # the original resizes the padded image to 384×384 for ZoeDepth
 ZOE_PAD = 31  # reflect padding on each side before that resize: int(sqrt(224 / 2) * 3)

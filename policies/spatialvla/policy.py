@@ -15,6 +15,7 @@ import torch
 from torch import nn
 
 from policies.bridge_io import to_env_action
+from policies.chunking import ActionEnsembler
 from policies.spatialvla.configuration import SpatialVLAConfig
 from policies.spatialvla.modeling import SpatialVLAModel
 from policies.spatialvla.processing import (
@@ -22,9 +23,8 @@ from policies.spatialvla.processing import (
     IMAGE_TOKEN,
     SpatialVLAProcessor,
 )
-from simpler_scale.attention import AttentionTemperature
-from simpler_scale.ensemble import ActionEnsembler
-from simpler_scale.methods import (
+from simpler_scale.core.attention import AttentionTemperature
+from simpler_scale.core.methods import (
     BatchChooser,
     Chooser,
     DecodingMethod,
@@ -33,7 +33,7 @@ from simpler_scale.methods import (
     build_method,
     one_episode,
 )
-from simpler_scale.types import Observation
+from simpler_scale.core.types import Observation
 
 DEFAULT_CHECKPOINT = "IPEC-COMMUNITY/spatialvla-4b-224-pt"
 ENSEMBLE_HORIZON = 4

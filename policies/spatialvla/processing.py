@@ -19,8 +19,8 @@ import torch
 from scipy.stats import norm
 from tokenizers import Tokenizer
 
-from simpler_scale.checkpoints import CheckpointError, read_json_object, read_tokenizer
-from simpler_scale.vocab import VocabSlice
+from policies.checkpoints import CheckpointError, read_json_object, read_tokenizer
+from simpler_scale.core.vocab import VocabSlice
 
 IMAGE_TOKEN = "<image>"
 ACTION_TOKEN = "<ACTION{:05d}>"

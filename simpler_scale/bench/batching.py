@@ -22,8 +22,8 @@ import numpy as np
 import torch
 
 import policies
-from simpler_scale.config import build_run_method, resolve
-from simpler_scale.types import Observation
+from simpler_scale.core.types import Observation
+from simpler_scale.evaluation.config import build_run_method, resolve
 
 TASK = "carrot"
 PARTS = ("policy", "env", "e2e")
@@ -102,7 +102,7 @@ def bench_env(sizes: list[int], steps: int) -> None:
 
 
 def bench_end_to_end(sizes: list[int]) -> None:
-    from simpler_scale.runner import EpisodeSpec, EpisodeWorker, RunIdentity, policy_settings
+    from simpler_scale.evaluation.worker import EpisodeSpec, EpisodeWorker, RunIdentity, policy_settings
 
     config = {**resolve("spatialvla"), "checkpoint": "tiny", "method": "scale"}
     identity = RunIdentity("spatialvla", "tiny", "scale", "bench", "bench")

@@ -7,7 +7,7 @@ Variants, run on the same drifting synthetic observations in interleaved rounds 
 drift and neighbours' load hit all alike):
 
 - ``plain``: the floor — the same model calls (image features, prefill, one decode step per token) in a minimal
-  loop with the same argmax (``simpler_scale.decoding.greedy``) only, plus the same processing and action decoding; no method layer.
+  loop with the same argmax (``simpler_scale.core.decoding.greedy``) only, plus the same processing and action decoding; no method layer.
 - ``greedy``, ``scale``, ``sampling``, ``topk``, ``topp``, ``two-step``: one model call through the core's method
   layer (``policy.act`` for SpatialVLA, whose every control step is a call; ``predict_chunk`` for π0-FAST, whose
   call serves ``execute_steps`` control steps), with the configs' paper settings.
@@ -43,12 +43,12 @@ import torch
 
 import policies
 from policies.bridge_io import to_env_action
-from simpler_scale.checkpoints import DTYPES
-from simpler_scale.config import build_run_method, resolve
-from simpler_scale.decoding import greedy
-from simpler_scale.methods import DecodingMethod, MethodBatch, build_method
-from simpler_scale.types import Observation
-from simpler_scale.vocab import VocabSlice
+from policies.checkpoints import DTYPES
+from simpler_scale.core.decoding import greedy
+from simpler_scale.core.methods import DecodingMethod, MethodBatch, build_method
+from simpler_scale.core.types import Observation
+from simpler_scale.core.vocab import VocabSlice
+from simpler_scale.evaluation.config import build_run_method, resolve
 
 METHODS = ("greedy", "scale", "sampling", "topk", "topp", "two-step")
 SIZES = {"tiny": "tiny", "full": "random-full"}

@@ -16,9 +16,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from simpler_scale.config import config_hash, resolve
-from simpler_scale.executors import Progress, RunJob, plan_work, run_in_process
-from simpler_scale.runner import EpisodeSpec
+from simpler_scale.evaluation.config import config_hash, resolve
+from simpler_scale.evaluation.executors import Progress, RunJob, plan_work, run_in_process
+from simpler_scale.evaluation.worker import EpisodeSpec
 
 OVERHEAD_GOAL, EFFICIENCY_GOAL = 0.10, 0.8
 
@@ -45,7 +45,7 @@ def measure(executor: str, workers: int, episodes: int, folder: Path) -> dict[st
     if executor == "local":
         run_in_process([job], items, batch_size=1, progress=progress)
     else:
-        from simpler_scale.executors.ray import RayExecutor
+        from simpler_scale.evaluation.executors.ray import RayExecutor
 
         RayExecutor(workers=workers, batch_size=1).run([job], items, progress)
     times = progress.times

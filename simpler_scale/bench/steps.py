@@ -20,8 +20,8 @@ import time
 import numpy as np
 
 from simpler_scale.bench.recording import env_stepper, step_trace
-from simpler_scale.runner import StepRecord
-from simpler_scale.steps import StepsStore
+from simpler_scale.evaluation.worker import StepRecord
+from simpler_scale.results.steps import StepsStore
 
 GOAL_SHARE = 0.02
 INFO = {"success": False, "src_on_target": False, "is_src_obj_grasped": False, "consecutive_grasp": False,

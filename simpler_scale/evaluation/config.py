@@ -1,0 +1,380 @@
+"""Run configuration: ``configs/defaults.yaml`` ← ``configs/<policy>.yaml`` ← ``--config FILE`` ← ``--set key=value``
+← the CLI flags.
+
+Every layer may only set keys the defaults and the backbone's YAML define (free-form: ``policy_options``,
+``checkpoint_aliases``), so a typo is an error that lists the valid keys instead of a silently ignored setting. The
+merged result is validated by the typed models below (ranges included, for every method's parameters whether the
+chosen method uses them or not) before anything is built, and handed on as the same plain dict.
+"""
+
+from __future__ import annotations
+
+import copy
+import hashlib
+import json
+from collections.abc import Mapping
+from importlib import resources
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+import yaml
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+from simpler_scale.core.methods import DecodingMethod, MethodError, build_method, method_class, method_parameters
+
+FREE_FORM = ("policy_options", "checkpoint_aliases")
+"""Sections whose keys belong to a policy adapter and are validated by it, not here."""
+
+EXECUTION_KEYS = ("batch_size", "executor", "workers", "ray_address")
+"""How a run executes, not what it computes: outside the config hash, so they may change on a resume."""
+
+RUN_RECORD_KEYS = ("config_hash",)
+"""Keys a run folder's ``config.yaml`` adds; accepted (and ignored) in ``--config`` so a run can be fed back."""
+
+DEVICE_PATTERN = r"^(cpu|cuda(:\d+)?)$"
+ENV_BACKENDS = ("cpu", "gpu", "cuda")
+
+
+class ConfigError(ValueError):
+    """A configuration a user wrote that cannot be run; the message lists the valid choices."""
+
+
+def _not_bool(value: Any) -> Any:
+    """YAML's true/false are not numbers: passed on as text, so they fail as the field's type and say what it takes."""
+    return str(value).lower() if isinstance(value, bool) else value
+
+
+Number = Annotated[float, BeforeValidator(_not_bool)]
+Integer = Annotated[int, BeforeValidator(_not_bool)]
+
+
+def _field(allowed: str, **constraints: Any) -> Any:
+    """A required field whose ``description`` is the "what is allowed" half of its error message."""
+    return Field(description=allowed, **constraints)
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class DecodingSettings(_Section):
+    sampled_positions: Integer | None = _field("an integer >= 1 or null (every position)", ge=1)
+    eps: Number = _field("a number > 0 with eps * (|V| - 1) < 1 for the backbone's largest vocabulary slice", gt=0)
+
+
+class ScaleSettings(_Section):
+    T0: Number = _field("a number > 0", gt=0)
+    alpha: Number = _field("a number in [0, 1]", ge=0, le=1)
+    kappa: Number = _field("a number >= 1", ge=1)
+    sensitivity: Number = _field("a number >= 0", ge=0)
+
+
+class SamplingSettings(_Section):
+    temperature: Number = _field("a number > 0", gt=0)
+
+
+class TopKSettings(_Section):
+    k: Integer = _field("an integer >= 1", ge=1)
+    temperature: Number = _field("a number > 0", gt=0)
+
+
+class TopPSettings(_Section):
+    p: Number = _field("a number in (0, 1]", gt=0, le=1)
+    temperature: Number = _field("a number > 0", gt=0)
+
+
+class MethodsSettings(_Section):
+    sampling: SamplingSettings
+    topk: TopKSettings
+    topp: TopPSettings
+
+
+class EnvSettings(_Section):
+    sim_backend: Literal[ENV_BACKENDS] = _field(f"one of {', '.join(ENV_BACKENDS)}")
+    render_backend: Literal[ENV_BACKENDS] = _field(f"one of {', '.join(ENV_BACKENDS)}")
+
+
+class RunConfig(_Section):
+    """The whole configuration of a run; ``model_dump()`` is the plain dict every other module reads."""
+
+    policy: str = _field("a backbone name")
+    method: str = _field("a decoding method name")
+    checkpoint: str | None = _field("a folder, hub id, alias or 'tiny'")
+    checkpoint_aliases: dict[str, str] = _field("a mapping of alias to checkpoint")
+    policy_options: dict[str, Any] = _field("a mapping of the policy's load options")
+    largest_vocab_slice: Integer | None = _field("an integer >= 1 or null (no tokens)", ge=1)
+    tasks: list[str] = _field("comma-separated task names or env ids, each once, or 'all'")
+    episodes: str = _field("'start:stop', 'a,b,c' or 'all'")
+    seeds: list[Integer] = _field("unique integers >= 0, e.g. 0 or 0,1,2")
+    device: str = _field("cpu, cuda or cuda:N", pattern=DEVICE_PATTERN)
+    dtype: Literal["float32", "bfloat16", "float16"] | None = _field("float32, bfloat16, float16 or null")
+    record: bool = _field("true or false")
+    env: EnvSettings
+    decoding: DecodingSettings
+    scale: ScaleSettings
+    methods: MethodsSettings
+    batch_size: Integer = _field("an integer >= 1", ge=1)
+    executor: Literal["local", "ray"] = _field("local or ray")
+    workers: Integer = _field("an integer >= 1", ge=1)
+    ray_address: str | None = _field("an address string or null")
+
+    @field_validator("method")
+    @classmethod
+    def _known_method(cls, name: str) -> str:
+        try:
+            method_class(name)
+        except MethodError as error:
+            raise ValueError(str(error)) from None
+        return name
+
+    @field_validator("tasks", mode="before")
+    @classmethod
+    def _task_names(cls, value: Any) -> list[str]:
+        from envs.tasks import TASKS, get_task
+
+        names = value.split(",") if isinstance(value, str) else value
+        if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+            raise ValueError("takes task names")
+        names = [n.strip() for n in names if n.strip()]
+        if names == ["all"]:
+            return list(TASKS)
+        if not names:
+            raise ValueError(f"names no task; use short names or env ids ({', '.join(TASKS)}) or 'all'")
+        short = [get_task(n).name for n in names]  # UnknownTaskError (a ValueError) lists the valid tasks
+        repeated = sorted({n for n in short if short.count(n) > 1})
+        if repeated:
+            raise ValueError(f"names task {', '.join(repeated)} twice (short name and env id count as the same task)")
+        return short
+
+    @field_validator("episodes", mode="before")
+    @classmethod
+    def _episode_text(cls, value: Any) -> Any:
+        if isinstance(value, list):
+            return ",".join(str(v) for v in value)
+        return str(value) if isinstance(value, int) and not isinstance(value, bool) else value
+
+    @field_validator("seeds", mode="before")
+    @classmethod
+    def _seed_list(cls, value: Any) -> Any:
+        if isinstance(value, str):
+            try:
+                return [int(part) for part in value.split(",") if part.strip()]
+            except ValueError:
+                raise ValueError("must be comma-separated integers >= 0, e.g. 0,1,2") from None
+        return [value] if isinstance(value, int) and not isinstance(value, bool) else value
+
+    @field_validator("seeds")
+    @classmethod
+    def _seeds_in_range(cls, seeds: list[int]) -> list[int]:
+        if not seeds:
+            raise ValueError("names no seed")
+        if any(s < 0 for s in seeds):
+            raise ValueError("must be integers >= 0")
+        if len(set(seeds)) != len(seeds):
+            raise ValueError("repeats a seed; each seed plays every episode once")
+        return seeds
+
+    @model_validator(mode="after")
+    def _plan_and_bounds(self) -> RunConfig:
+        from envs.tasks import get_task, parse_episodes
+
+        for name in self.tasks:
+            try:
+                parse_episodes(self.episodes, get_task(name))
+            except ValueError as error:
+                raise _Problem("episodes", self.episodes, str(error)) from None
+        if self.largest_vocab_slice is not None and self.decoding.eps * (self.largest_vocab_slice - 1) >= 1:
+            raise _Problem("decoding.eps", self.decoding.eps,
+                           f"must be < 1 / (|V| - 1) = {1 / (self.largest_vocab_slice - 1):.3g} for {self.policy}'s "
+                           f"largest vocabulary slice (|V| = {self.largest_vocab_slice})")
+        return self
+
+
+class _Problem(ValueError):
+    """A cross-field problem, raised from a model validator with the key it is about."""
+
+    def __init__(self, key: str, value: Any, allowed: str):
+        super().__init__(allowed)
+        self.key, self.value, self.allowed = key, value, allowed
+
+
+def _allowed(loc: tuple, model: type[BaseModel] = RunConfig) -> str | None:
+    """The ``description`` of the field at ``loc``: what the schema allows there."""
+    field = None
+    for part in loc:
+        if not (isinstance(model, type) and issubclass(model, BaseModel)) or part not in model.model_fields:
+            return field.description if field is not None else None
+        field = model.model_fields[part]
+        model = field.annotation
+    return field.description if field is not None else None
+
+
+def _validation_message(error: ValidationError) -> str:
+    """One line for the first problem: ``key = value: what is allowed``."""
+    first = error.errors()[0]
+    if isinstance(first.get("ctx", {}).get("error"), _Problem):
+        problem = first["ctx"]["error"]
+        return f"{problem.key} = {problem.value!r}: {problem.allowed}"
+    loc = tuple(p for p in first["loc"] if not isinstance(p, int))
+    key = ".".join(str(p) for p in loc)
+    if first["type"] == "missing":
+        return f"{key} is missing: set it to {_allowed(loc) or 'a value'}"
+    if first["type"] == "value_error":
+        reason = first["msg"].removeprefix("Value error, ")
+    else:
+        reason = f"must be {_allowed(loc) or first['msg']}"
+    more = len(error.errors()) - 1
+    return f"{key} = {first['input']!r}: {reason}" + (f" (and {more} more problem{'s' * (more > 1)})" if more else "")
+
+
+def _config_file(name: str) -> Path:
+    return Path(str(resources.files("configs").joinpath(name)))
+
+
+def available_policies() -> list[str]:
+    return sorted(p.stem for p in Path(str(resources.files("configs"))).glob("*.yaml") if p.stem != "defaults")
+
+
+def _read_yaml(path: Path) -> dict[str, Any]:
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except FileNotFoundError:
+        raise ConfigError(f"config file {str(path)!r} does not exist") from None
+    except IsADirectoryError:
+        raise ConfigError(f"config file {str(path)!r} is a folder; pass a YAML file") from None
+    except (OSError, UnicodeDecodeError) as error:
+        raise ConfigError(f"config file {str(path)!r} cannot be read: {error}") from None
+    except yaml.YAMLError as error:
+        raise ConfigError(f"config file {str(path)!r} is not valid YAML: {' '.join(str(error).split())}") from None
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {str(path)!r} must hold a mapping at the top level")
+    return data
+
+
+def _merge(base: dict, update: dict, where: str = "") -> dict:
+    """Deep-merges ``update`` into a copy of ``base``, refusing keys ``base`` does not define."""
+    merged = copy.deepcopy(base)
+    for key, value in update.items():
+        path = where + str(key)
+        if key not in base:
+            scope = f" under {where[:-1]}" if where else ""
+            raise ConfigError(f"unknown config key {path!r}; valid keys{scope}: {', '.join(sorted(base)) or '(none)'}")
+        if isinstance(base[key], dict):
+            if not isinstance(value, dict):
+                raise ConfigError(f"config key {path!r} takes a mapping, got {value!r}")
+            free = not where and key in FREE_FORM
+            merged[key] = {**base[key], **value} if free else _merge(base[key], value, path + ".")
+        else:
+            merged[key] = value
+    return merged
+
+
+def parse_override(text: str) -> dict[str, Any]:
+    """``a.b=value`` → {"a": {"b": value}}; the value is read as YAML (numbers, booleans, lists, null)."""
+    key, sep, raw = text.partition("=")
+    if not sep or not key.strip():
+        raise ConfigError(f"--set takes key=value, got {text!r}")
+    try:
+        value = yaml.safe_load(raw) if raw.strip() else ""
+    except yaml.YAMLError:
+        value = raw
+    if ":" in raw and isinstance(value, int | float):
+        value = raw.strip()  # YAML 1.1 reads 0:24 as a base-60 number; here it is an episode range
+    nested: dict[str, Any] = value
+    for part in reversed(key.strip().split(".")):
+        nested = {part: nested}
+    return nested
+
+
+def validate(config: Mapping[str, Any]) -> dict[str, Any]:
+    """The validated plain dict (values normalised: seeds a list, tasks short names); ConfigError otherwise."""
+    try:
+        return RunConfig.model_validate(dict(config)).model_dump()
+    except ValidationError as error:
+        raise ConfigError(_validation_message(error)) from None
+
+
+def resolve(policy: str | None, config_file: str | Path | None = None, overrides: list[str] = (),
+            settings: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """The full, validated configuration of a run. ``policy`` may be None when ``config_file`` names it (a run
+    folder's own ``config.yaml``); ``settings`` (flat keys, e.g. from CLI flags) apply last."""
+    user = {}
+    if config_file is not None:
+        user = {k: v for k, v in _read_yaml(Path(config_file)).items() if k not in RUN_RECORD_KEYS}
+        if policy is not None and user.get("policy", policy) != policy:
+            raise ConfigError(f"--config {config_file} is for policy {user['policy']!r}, not {policy!r}")
+        policy = policy or user.get("policy")
+    if policy is None:
+        raise ConfigError("no policy: pass --policy (one of " + ", ".join(available_policies()) + ")")
+    if policy not in available_policies():
+        raise ConfigError(f"policy = {policy!r}: must be one of {', '.join(available_policies())}")
+    backbone = _read_yaml(_config_file(f"{policy}.yaml"))
+    config = _merge({**_read_yaml(_config_file("defaults.yaml")), **backbone}, user)
+    for text in overrides:
+        config = _merge(config, parse_override(text))
+    config = _merge(config, dict(settings or {}))
+    return validate(config)
+
+
+def method_settings(config: dict[str, Any], method: str) -> dict[str, Any]:
+    """The keyword parameters of ``method`` under this config: shared decoding/SCALE keys it takes + its own."""
+    try:
+        accepted = method_parameters(method)
+    except MethodError as error:
+        raise ConfigError(str(error)) from None
+    shared = {**config["decoding"], **config["scale"]}
+    params = {key: value for key, value in shared.items() if key in accepted}
+    own = config["methods"].get(method, {})
+    unknown = sorted(set(own) - accepted)
+    if unknown:
+        raise ConfigError(f"methods.{method} has unknown keys {', '.join(unknown)}; valid: {', '.join(sorted(accepted))}")
+    return {**params, **own}
+
+
+def build_run_method(config: dict[str, Any], method: str) -> DecodingMethod:
+    try:
+        return build_method(method, **method_settings(config, method))
+    except MethodError as error:
+        raise ConfigError(str(error)) from None
+
+
+def resolve_checkpoint_alias(config: dict[str, Any], checkpoint: str | None) -> str | None:
+    """The checkpoint to load: the given one (an alias from the YAML is expanded) or the backbone's default."""
+    checkpoint = checkpoint or config["checkpoint"]
+    return config["checkpoint_aliases"].get(checkpoint, checkpoint)
+
+
+def decisive_settings(config: dict[str, Any], method: str, checkpoint: str) -> dict[str, Any]:
+    """Everything that decides an episode's outcome (not where, how fast, or which episodes are planned)."""
+    return {
+        "policy": config["policy"],
+        "checkpoint": checkpoint,
+        "method": method,
+        "method_params": method_settings(config, method),
+        "policy_options": config["policy_options"],
+        "env": config["env"],
+        "dtype": config["dtype"],
+    }
+
+
+def config_hash(config: dict[str, Any], method: str, checkpoint: str) -> str:
+    """A short hash of ``decisive_settings``."""
+    decisive = decisive_settings(config, method, checkpoint)
+    return hashlib.sha256(json.dumps(decisive, sort_keys=True, default=str).encode()).hexdigest()[:12]
+
+
+def _flatten(settings: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    flat: dict[str, Any] = {}
+    for key, value in settings.items():
+        if isinstance(value, Mapping) and value:
+            flat.update(_flatten(value, f"{prefix}{key}."))
+        else:
+            flat[f"{prefix}{key}"] = value
+    return flat
+
+
+def settings_difference(old: Mapping[str, Any], new: Mapping[str, Any]) -> list[str]:
+    """``key: old → new`` for every flattened setting that differs (for a refusal that says what changed)."""
+    before, after = _flatten(old), _flatten(new)
+    return [f"{key}: {before.get(key, '(unset)')!r} → {after.get(key, '(unset)')!r}"
+            for key in sorted(set(before) | set(after)) if before.get(key) != after.get(key)]

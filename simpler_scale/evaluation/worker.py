@@ -1,0 +1,233 @@
+"""The evaluation loop: a driver that pulls pending episodes and workers that play them in lock-step batches.
+
+Episodes are planned as plain ``EpisodeSpec`` values and each one is decided by its spec alone (its method's
+generator is seeded from task, episode id and seed, and its uncertainty history is its own), so a resumed, sharded
+or batched run gives the same rows as an uninterrupted one-at-a-time run. Only the driver writes results: an
+``EpisodeWorker`` returns ``EpisodeResult``s and the driver appends their rows to the run's ``ResultsStore``.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import time
+import zlib
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import asdict, dataclass, field
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from simpler_scale.core.attention import AttentionMapCapture
+from simpler_scale.core.methods import StepTrace
+from simpler_scale.evaluation.recording import EpisodeRecorder
+from simpler_scale.results.steps import p_max_mean
+
+log = logging.getLogger("simpler_scale")
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    task: str
+    episode_id: int
+    seed: int
+
+    @property
+    def key(self) -> tuple[str, int, int]:
+        return (self.task, self.episode_id, self.seed)
+
+    @property
+    def sampler_seed(self) -> int:
+        """The method's generator seed: a function of the spec only, so results do not depend on run order."""
+        return zlib.crc32(f"{self.task}/{self.episode_id}/{self.seed}".encode())
+
+
+@dataclass(frozen=True)
+class RunIdentity:
+    """The columns every row of a run shares."""
+
+    policy: str
+    checkpoint: str
+    method: str
+    config_hash: str
+    asset_source: str
+
+
+@dataclass
+class StepRecord:
+    """One executed env step of an episode."""
+
+    step: int  # 0-based env step index
+    trace: StepTrace | None  # the model call that produced this step's action; None when served from a queue
+    action: np.ndarray  # (7,) executed env action
+    info: dict  # asdict(envs.StepInfo)
+
+
+@dataclass
+class EpisodeResult:
+    spec: EpisodeSpec
+    row: dict  # the episodes.jsonl row (ROW_COLUMNS of simpler_scale.results.episodes)
+    steps: list[StepRecord]  # one per executed env step, in order
+
+
+def plan_episodes(tasks: Iterable[Any], episodes: str, seeds: Iterable[int],
+                  parse_episodes: Callable[[str, Any], list[int]]) -> list[EpisodeSpec]:
+    """Task-major order (one env per task), then seed, then episode id."""
+    return [EpisodeSpec(task.name, episode_id, seed)
+            for task in tasks for seed in seeds for episode_id in parse_episodes(episodes, task)]
+
+
+def batches(specs: list[EpisodeSpec], batch_size: int) -> Iterator[list[EpisodeSpec]]:
+    """Consecutive groups of at most ``batch_size`` specs of one task, in plan order."""
+    if batch_size < 1:
+        raise ValueError(f"batch size must be >= 1, got {batch_size}")
+    for task in dict.fromkeys(s.task for s in specs):
+        of_task = [s for s in specs if s.task == task]
+        for start in range(0, len(of_task), batch_size):
+            yield of_task[start:start + batch_size]
+
+
+def recording_path(run_dir: Path, spec: EpisodeSpec) -> Path:
+    return run_dir / "recordings" / spec.task / f"episode{spec.episode_id:03d}_seed{spec.seed}.rrd"
+
+
+def policy_settings(config: dict) -> dict:
+    """What ``EpisodeWorker`` needs to load the run's policy replica."""
+    return {"policy": config["policy"], "checkpoint": config["checkpoint"], "device": config["device"],
+            "dtype": config["dtype"], "policy_options": config["policy_options"]}
+
+
+@dataclass
+class _Episode:
+    """One episode's running account inside a batch."""
+
+    spec: EpisodeSpec
+    recorder: EpisodeRecorder | None
+    policy_seconds: float = 0.0
+    steps: list[StepRecord] = field(default_factory=list)
+
+    def row(self, identity: RunIdentity, sim_seconds: float, decode_failures: int) -> dict[str, Any]:
+        infos = [s.info for s in self.steps]
+        traces = [s.trace for s in self.steps if s.trace is not None]
+        us = [t.u for t in traces if t.u is not None]
+        last = infos[-1]
+        return {
+            **asdict(identity),
+            "task": self.spec.task,
+            "episode_id": self.spec.episode_id,
+            "seed": self.spec.seed,
+            "success": bool(last["success"]),
+            "first_success_step": next((s.step for s in self.steps if s.info["success"]), None),
+            "any_grasped": bool(last["is_src_obj_grasped"]),
+            "any_consecutive_grasp": bool(last["consecutive_grasp"]),
+            "steps": len(self.steps),
+            "u_mean": float(np.mean(us)) if us else None,
+            "u_max": float(np.max(us)) if us else None,
+            "gamma_mean": float(np.mean([t.gamma for t in traces])) if traces else None,
+            "p_max_mean": p_max_mean(traces),
+            "model_calls": len(traces),
+            "decode_failures": decode_failures,
+            "sim_seconds": sim_seconds,
+            "policy_seconds": self.policy_seconds,
+            "record_seconds": self.recorder.seconds if self.recorder is not None else 0.0,
+            "finished_at": datetime.now(UTC).isoformat(timespec="seconds"),
+        }
+
+
+class EpisodeWorker:
+    """One policy replica + its envs (one batched env per task, made lazily). Plays batches in lock-step."""
+
+    def __init__(self, policy_settings: dict, env_settings: dict, batch_size: int):
+        import policies
+
+        if batch_size < 1:
+            raise ValueError(f"batch size must be >= 1, got {batch_size}")
+        self.policy = policies.load(policy_settings["policy"], policy_settings["checkpoint"],
+                                    device=policy_settings["device"], dtype=policy_settings["dtype"],
+                                    **policy_settings["policy_options"])
+        self.env_settings = dict(env_settings)
+        self.batch_size = batch_size
+        self._envs: dict[str, Any] = {}
+
+    def _env(self, task: str):
+        if task not in self._envs:
+            from envs.batched import make_batched_env
+
+            for other in list(self._envs):  # one task at a time: free the previous task's envs first
+                self._envs.pop(other).close()
+            self._envs[task] = make_batched_env(task, self.batch_size, **self.env_settings)
+        return self._envs[task]
+
+    def play(self, specs: list[EpisodeSpec], *, config: dict, identity: RunIdentity, run_dir: Path | None,
+             record: bool, rerun_connect: str | None = None) -> list[EpisodeResult]:
+        """Plays ``specs`` (one task, at most ``batch_size``) to the task's step limit; one result per spec."""
+        from simpler_scale.evaluation.config import build_run_method
+
+        if not specs or len(specs) > self.batch_size or len({s.task for s in specs}) != 1:
+            raise ValueError(f"play() takes 1..{self.batch_size} specs of one task, got {[s.key for s in specs]}")
+        env = self._env(specs[0].task)
+        policy = self.policy
+        methods = [build_run_method(config, config["method"]) for _ in specs]
+        for method, spec in zip(methods, specs, strict=True):
+            method.reset(spec.sampler_seed)
+        policy.reset(len(specs))
+        observations = env.reset([(s.episode_id, s.seed) for s in specs])
+        episodes = [_Episode(spec, self._recorder(spec, identity, obs.instruction, run_dir, record, rerun_connect))
+                    for spec, obs in zip(specs, observations, strict=True)]
+        vision = policy.vision_attention_modules()
+        recording = any(e.recorder is not None for e in episodes)
+        capture = AttentionMapCapture(vision[-1]) if recording and vision else None
+        with contextlib.ExitStack() as stack:
+            for episode in episodes:
+                if episode.recorder is not None:
+                    stack.enter_context(episode.recorder)
+            if capture is not None:
+                stack.enter_context(capture)
+            for step in range(env.task.max_steps):
+                started = time.perf_counter()
+                actions = np.asarray(policy.act_batch(observations, methods), dtype=np.float64)
+                traces = list(policy.last_traces)
+                share = (time.perf_counter() - started) / len(specs)
+                next_observations, infos = env.step(actions)
+                called = [b for b, trace in enumerate(traces) if trace is not None]  # the vision batch's rows
+                for b, episode in enumerate(episodes):
+                    episode.policy_seconds += share
+                    record_ = StepRecord(step, traces[b], actions[b], asdict(infos[b]))
+                    episode.steps.append(record_)
+                    if episode.recorder is not None:
+                        attention = capture.latest[called.index(b)].numpy() if capture is not None and b in called \
+                            else None
+                        episode.recorder.log_step(step, observations[b].image, actions[b], traces[b], attention,
+                                                  record_.info)
+                observations = next_observations
+            sim_seconds = env.sim_seconds()
+            failures = getattr(policy, "episode_decode_failures", [0] * len(specs))
+            rows = [e.row(identity, sim_seconds[b], failures[b]) for b, e in enumerate(episodes)]
+            for episode, row in zip(episodes, rows, strict=True):
+                if episode.recorder is not None:
+                    episode.recorder.finish(_outcome(row))
+        return [EpisodeResult(e.spec, row, e.steps) for e, row in zip(episodes, rows, strict=True)]
+
+    @staticmethod
+    def _recorder(spec: EpisodeSpec, identity: RunIdentity, instruction: str, run_dir: Path | None, record: bool,
+                  rerun_connect: str | None) -> EpisodeRecorder | None:
+        path = recording_path(run_dir, spec) if record and run_dir is not None else None
+        if path is None and rerun_connect is None:
+            return None
+        return EpisodeRecorder(path, connect=rerun_connect, meta={
+            **asdict(identity), "task": spec.task, "episode_id": spec.episode_id, "seed": spec.seed,
+            "instruction": instruction,
+        })
+
+    def close(self) -> None:
+        for env in self._envs.values():
+            env.close()
+        self._envs.clear()
+
+
+def _outcome(row: dict) -> dict:
+    """The episode summary a recording ends with (the fields of ``envs.rollout.EpisodeOutcome``)."""
+    keys = ("success", "first_success_step", "any_grasped", "any_consecutive_grasp", "steps", "sim_seconds")
+    return {key: row[key] for key in keys}

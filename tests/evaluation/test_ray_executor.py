@@ -1,0 +1,176 @@
+"""The Ray executor on a small local Ray cluster: same rows as the local executor, resume across executors, a worker
+process killed mid-episode (exactly-once completion, then the retry bound), and no Ray import on the local path."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+
+from simpler_scale.evaluation.config import config_hash, resolve
+from simpler_scale.evaluation.executors import ExecutorError, Progress, RunJob, execute_jobs, plan_work
+from simpler_scale.evaluation.worker import EpisodeSpec
+
+# Not outcomes: timings, and the label of how the asset folder was found (a process that set MS_ASSET_DIR itself
+# reads it back as "MS_ASSET_DIR"; Ray workers started after that inherit it) — the folder is the same.
+TIMING_COLUMNS = ("sim_seconds", "policy_seconds", "record_seconds", "finished_at", "asset_source")
+
+
+def test_local_executor_and_the_cli_import_nothing_of_ray():
+    code = ("import sys, simpler_scale.run, simpler_scale.sweep, simpler_scale.evaluation.executors; "
+            "assert not [m for m in sys.modules if m == 'ray' or m.startswith('ray.')], 'ray imported'")
+    subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
+
+
+ray = pytest.importorskip("ray")
+
+
+@pytest.fixture(scope="module")
+def ray_cluster():
+    """One small local cluster for the module (the executor joins an initialized Ray instead of starting one)."""
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    yield
+    ray.shutdown()
+
+
+def make_job(tmp_path, name: str, policy: str, method: str, episodes: range, checkpoint: str) -> RunJob:
+    config = {**resolve(policy), "checkpoint": checkpoint, "method": method}
+    return RunJob(config, config_hash(config, method, checkpoint), tmp_path / name,
+                  [EpisodeSpec("carrot", i, 0) for i in episodes])
+
+
+def comparable(rows: list[dict]) -> list[dict]:
+    return sorted(({k: v for k, v in row.items() if k not in TIMING_COLUMNS} for row in rows),
+                  key=lambda row: (row["task"], row["episode_id"], row["seed"]))
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_ray_rows_equal_local_rows_and_a_local_run_resumes_on_ray(tmp_path, ray_cluster):
+    local = make_job(tmp_path, "local", "spatialvla", "scale", range(3), "tiny")
+    assert execute_jobs([local], executor="local", progress=False) == 3
+    mixed = make_job(tmp_path, "mixed", "spatialvla", "scale", range(1), "tiny")
+    assert execute_jobs([mixed], executor="local", progress=False) == 1
+    mixed.specs = [EpisodeSpec("carrot", i, 0) for i in range(3)]  # the same folder, now resumed on Ray
+    assert execute_jobs([mixed], executor="ray", workers=2, progress=False) == 2
+    rows = mixed.store.rows()
+    assert len(rows) == 3 and len({(r["task"], r["episode_id"], r["seed"]) for r in rows}) == 3
+    assert comparable(rows) == comparable(local.store.rows())
+    assert all(row["u_mean"] is not None and row["gamma_mean"] != 1.0 for row in rows)  # SCALE sampled on Ray
+
+
+def run_in_thread(executor, job: RunJob):
+    """Runs the executor on ``job`` in a thread (the test kills its workers meanwhile); returns (thread, outcome)."""
+    outcome: dict = {}
+    items = plan_work([job], batch_size=1)
+
+    def target():
+        try:
+            outcome["played"] = executor.run([job], items, Progress(len(items), enabled=False, description="t"))
+        except Exception as error:
+            outcome["error"] = error
+
+    thread = threading.Thread(target=target, daemon=True)
+    thread.start()
+    return thread, outcome
+
+
+def wait_for(condition, timeout: float = 240.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not condition():
+        assert time.monotonic() < deadline, "timed out"
+        time.sleep(0.2)
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_a_killed_worker_requeues_its_episode_and_every_episode_runs_once(tmp_path, ray_cluster):
+    from simpler_scale.evaluation.executors.ray import RayExecutor
+
+    job = make_job(tmp_path, "fault", "scripted", "greedy", range(3), "privileged")
+    executor = RayExecutor(workers=1, batch_size=1)
+    thread, outcome = run_in_thread(executor, job)
+    wait_for(lambda: len(job.store.rows()) >= 1)  # the driver has handed episode 1 out by now
+    victim = executor.worker_pids()[0]
+    time.sleep(1.0)  # into episode 1 (an episode takes seconds)
+    os.kill(victim, signal.SIGKILL)
+    thread.join(timeout=300)
+    assert not thread.is_alive() and "error" not in outcome, outcome
+    assert outcome["played"] == 3 and executor.restarts == 1
+    keys = [(r["task"], r["episode_id"], r["seed"]) for r in job.store.rows()]
+    assert sorted(keys) == [("carrot", 0, 0), ("carrot", 1, 0), ("carrot", 2, 0)]
+    assert all(r["success"] for r in job.store.rows()), "the expert solves carrot 0-2 also after a restart"
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_an_episode_whose_worker_keeps_dying_ends_the_run_naming_it(tmp_path, ray_cluster):
+    from simpler_scale.evaluation.executors.ray import RayExecutor
+
+    job = make_job(tmp_path, "doomed", "scripted", "greedy", range(2), "privileged")
+    executor = RayExecutor(workers=1, batch_size=1, max_retries=0)
+    thread, outcome = run_in_thread(executor, job)
+    wait_for(lambda: executor.worker_pids())
+    time.sleep(2.0)  # inside episode 0 (making the env alone takes longer)
+    os.kill(executor.worker_pids()[0], signal.SIGKILL)
+    thread.join(timeout=300)
+    assert isinstance(outcome.get("error"), ExecutorError), outcome
+    assert "doomed: carrot episode 0 seed 0: the worker playing it died 1 times" in str(outcome["error"])
+    assert "giving up after 0 retries" in str(outcome["error"])
+    assert job.store.rows() == []
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_ctrl_c_stops_the_ray_workers_keeps_finished_episodes_and_the_run_resumes_locally(tmp_path):
+    from simpler_scale import sweep
+
+    path = tmp_path / "sweep.yaml"
+    path.write_text("name: interrupted\ntasks: [carrot]\nepisodes: '0:4'\n"
+                    "runs: [{policy: spatialvla, checkpoint: tiny, methods: [greedy]}]\n")
+    out = tmp_path / "out"
+    rows = out / "spatialvla_tiny_greedy" / "episodes.jsonl"
+    # SIGINT raises KeyboardInterrupt even where the test runner was started with SIGINT ignored (a background job)
+    code = ("import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
+            "from simpler_scale.sweep import main; "
+            f"sys.exit(main([{str(path)!r}, '--out', {str(out)!r}, '--executor', 'ray', '--workers', '2', "
+            "'--no-progress']))")
+    process = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        wait_for(lambda: rows.exists() and rows.read_bytes().count(b"\n") >= 1)
+        process.send_signal(signal.SIGINT)
+        _, stderr = process.communicate(timeout=120)
+    finally:
+        process.kill()
+    assert process.returncode == 130, stderr
+    assert "finished episodes are saved" in stderr and "Traceback" not in stderr
+    kept = rows.read_bytes().count(b"\n")
+    assert 1 <= kept < 4
+    assert sweep.main([str(path), "--out", str(out), "--no-progress"]) == 0  # the rest, on the local executor
+    keys = sorted(json.loads(line)["episode_id"] for line in rows.read_text().splitlines())
+    assert keys == [0, 1, 2, 3]
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_run_cli_on_ray_then_resumed_locally_with_more_episodes(tmp_path, ray_cluster):
+    from simpler_scale.results.steps import read_steps
+    from simpler_scale.run import main
+
+    out = tmp_path / "run"
+    common = ["--policy", "scripted", "--tasks", "carrot", "--out", str(out), "--no-progress"]
+    assert main([*common, "--episodes", "0:2", "--executor", "ray", "--workers", "2"]) == 0
+    config = (out / "config.yaml").read_text()
+    assert "executor: ray" in config
+    assert main([*common, "--episodes", "0:3"]) == 0  # the local executor continues the Ray run's folder
+    rows = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    assert sorted(r["episode_id"] for r in rows) == [0, 1, 2]
+    assert len({r["config_hash"] for r in rows}) == 1, "executor and workers are not part of the config hash"
+    steps = read_steps(out)  # the driver wrote every episode's steps, Ray's and the local one's
+    assert sorted(steps.groupby("episode_id").size().items()) == [(0, 60), (1, 60), (2, 60)]

@@ -1,0 +1,107 @@
+"""The Worker API on the real simulator: EpisodeWorker plays batches, the driver appends rows, rows equal B = 1."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from simpler_scale.evaluation.config import resolve
+from simpler_scale.evaluation.worker import EpisodeSpec, EpisodeWorker, RunIdentity, batches, policy_settings
+from simpler_scale.results.episodes import ROW_COLUMNS
+
+IDENTITY = RunIdentity(policy="scripted", checkpoint="privileged", method="greedy", config_hash="test",
+                       asset_source="test")
+
+
+def test_batches_group_one_task_at_most_b_in_plan_order():
+    specs = [EpisodeSpec("carrot", i, 0) for i in range(5)] + [EpisodeSpec("spoon", i, 0) for i in range(2)]
+    groups = [[s.key for s in group] for group in batches(specs, 2)]
+    assert groups == [[("carrot", 0, 0), ("carrot", 1, 0)], [("carrot", 2, 0), ("carrot", 3, 0)],
+                      [("carrot", 4, 0)], [("spoon", 0, 0), ("spoon", 1, 0)]]
+    with pytest.raises(ValueError, match="batch size must be >= 1"):
+        list(batches(specs, 0))
+
+
+@pytest.mark.sim
+def test_worker_returns_rows_and_one_step_record_per_env_step(tmp_path):
+    config = {**resolve("scripted"), "checkpoint": None, "method": "greedy"}
+    worker = EpisodeWorker(policy_settings(config), config["env"], batch_size=1)
+    try:
+        [result] = worker.play([EpisodeSpec("carrot", 0, 0)], config=config, identity=IDENTITY, run_dir=tmp_path,
+                               record=True)
+        with pytest.raises(ValueError, match="specs of one task"):
+            worker.play([EpisodeSpec("carrot", 0, 0), EpisodeSpec("spoon", 0, 0)], config=config,
+                        identity=IDENTITY, run_dir=tmp_path, record=False)
+    finally:
+        worker.close()
+    row = result.row
+    assert set(ROW_COLUMNS) <= set(row) and result.spec == EpisodeSpec("carrot", 0, 0)
+    assert [s.step for s in result.steps] == list(range(60)) == list(range(row["steps"]))
+    assert all(s.action.shape == (7,) and s.trace is None for s in result.steps)  # the expert calls no model
+    assert row["success"] == result.steps[-1].info["success"]
+    first = next((s.step for s in result.steps if s.info["success"]), None)
+    assert row["first_success_step"] == first
+    assert row["success"], "the scripted expert solves carrot episode 0"
+    assert [s.info["elapsed_steps"] for s in result.steps] == list(range(1, 61))
+    assert (tmp_path / "recordings" / "carrot" / "episode000_seed0.rrd").stat().st_size > 0
+    assert np.isfinite(np.stack([s.action for s in result.steps])).all()
+
+
+ROW_KEYS = ("success", "steps", "first_success_step", "any_grasped", "any_consecutive_grasp", "model_calls",
+            "decode_failures")
+
+
+def assert_rows_equal(sequential, batched):
+    for alone, together in zip(sequential, batched, strict=True):
+        assert alone.spec == together.spec
+        assert {k: alone.row[k] for k in ROW_KEYS} == {k: together.row[k] for k in ROW_KEYS}, alone.spec
+        for key in ("u_mean", "gamma_mean"):
+            assert (alone.row[key] is None) == (together.row[key] is None)
+            if alone.row[key] is not None:
+                assert together.row[key] == pytest.approx(alone.row[key], abs=1e-4), (alone.spec, key)
+        assert [s.trace is None for s in alone.steps] == [s.trace is None for s in together.steps]
+
+
+def play_both_ways(policy: str, method: str, batch_size: int, task: str = "carrot"):
+    """The same specs played one at a time and as one batch, by one worker (so both share its envs)."""
+    config = {**resolve(policy), "checkpoint": "tiny" if policy != "scripted" else None, "method": method}
+    identity = RunIdentity(policy, str(config["checkpoint"]), method, "test", "test")
+    specs = [EpisodeSpec(task, episode_id, 0) for episode_id in range(batch_size)]
+    worker = EpisodeWorker(policy_settings(config), config["env"], batch_size=batch_size)
+    try:
+        play = dict(config=config, identity=identity, run_dir=None, record=False)
+        sequential = [worker.play([spec], **play)[0] for spec in specs]
+        batched = worker.play(specs, **play)
+    finally:
+        worker.close()
+    return sequential, batched
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+@pytest.mark.parametrize("policy", ["spatialvla", "pi0fast"])
+@pytest.mark.parametrize("method", ["greedy", "scale", "sampling"])
+def test_a_batch_of_four_gives_the_rows_of_one_at_a_time(policy, method):
+    assert_rows_equal(*play_both_ways(policy, method, batch_size=4))
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_the_scripted_expert_keeps_its_successes_batched():
+    sequential, batched = play_both_ways("scripted", "greedy", batch_size=4)
+    assert_rows_equal(sequential, batched)
+    assert sum(r.row["success"] for r in batched) >= 3
+
+
+@pytest.mark.sim
+def test_a_dead_env_worker_names_its_episode():
+    from envs import EnvWorkerError, make_batched_env
+
+    envs = make_batched_env("carrot", 2)
+    try:
+        envs.reset([(3, 1), (4, 1)])
+        envs._processes[1].kill()
+        with pytest.raises(EnvWorkerError, match=r"carrot episode 4 seed 1 \(slot 1\) died during step"):
+            envs.step(np.zeros((2, 7)))
+    finally:
+        envs.close()

@@ -1,0 +1,170 @@
+"""The π0-FAST adapter end to end on the untrained tiny model: Bridge I/O, chunked execution, decoding methods."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from transformers.models.siglip.modeling_siglip import SiglipAttention
+
+import policies
+from policies.checkpoints import CheckpointNotFoundError
+from policies.pi0fast import load
+from policies.pi0fast.policy import Pi0FastPolicy
+from simpler_scale.core.methods import build_method
+from simpler_scale.core.policy import Policy
+from simpler_scale.core.types import Observation
+
+
+@pytest.fixture(scope="module")
+def policy() -> Pi0FastPolicy:
+    return load("tiny")
+
+
+@pytest.fixture()
+def observation() -> Observation:
+    rng = np.random.default_rng(3)
+    return Observation(image=rng.integers(0, 256, (480, 640, 3), dtype=np.uint8),
+                       instruction="put the spoon on the towel", ee_pose=np.array([0.3, 0, 0.1, 1, 0, 0, 0.0]),
+                       gripper_opening=1.0, state=np.array([0.3, 0.01, 0.12, 0.0, 0.05, -0.1, 0.0, 1.0]))
+
+
+def test_tiny_builds_without_files_and_is_a_policy(policy):
+    assert isinstance(policy, Policy)
+    assert (policy.name, policy.checkpoint) == ("pi0fast", "tiny")
+    modules = policy.vision_attention_modules()
+    assert len(modules) == policy.model.paligemma.config.vision_config.num_hidden_layers
+    assert all(isinstance(m, SiglipAttention) for m in modules)
+    assert policies.POLICIES["pi0fast"] == "policies.pi0fast"
+
+
+def test_fast_slice_is_the_mapped_fast_id_range(policy):
+    vocab, skip, n = policy.config.vocab_size, policy.config.fast_skip_tokens, policy.fast.bpe_vocab_size
+    assert len(policy.fast_slice) == n
+    assert policy.fast_slice.to_vocab_id(0) == vocab - 1 - skip - (n - 1)  # FAST id n-1
+    assert policy.fast_slice.stop - 1 == vocab - 1 - skip  # FAST id 0
+    generated = [vocab - 1 - skip - fast for fast in (0, 5, n - 1)] + [policy.text.end_id, 17]
+    assert policy.fast_ids(generated) == [0, 5, n - 1]
+
+
+def test_act_returns_a_bridge_action_and_requeries_every_four_steps(policy, observation):
+    policy.reset()
+    calls = []
+    for _ in range(9):
+        action = policy.act(observation)
+        assert action.shape == (7,) and np.isfinite(action).all() and action[6] in (-1.0, 1.0)
+        calls.append(policy.last_trace is not None)
+    assert calls == [True, False, False, False, True, False, False, False, True]
+
+
+def test_predict_chunk_is_deterministic_greedy_and_unnormalised(policy, observation):
+    first = policy.predict_chunk(observation.image, observation.instruction, observation.state)
+    ids = policy.last_generated
+    again = policy.predict_chunk(observation.image, observation.instruction, observation.state)
+    assert first.shape == (5, 7)
+    np.testing.assert_array_equal(first, again)
+    assert policy.last_generated == ids
+    assert all(t.tau is None for t in policy.last_trace.tokens)
+    normalized = policy.decode_actions(ids)
+    assert not np.allclose(normalized, 0)  # the tiny model emits real FAST tokens
+    np.testing.assert_allclose(first, policy.unnormalize(normalized))
+
+
+def test_scale_samples_only_the_first_five_fast_positions(policy, observation):
+    method = build_method("scale", sampled_positions=5, T0=0.3, alpha=0.66)
+    policy.reset()
+    for _ in range(3):
+        policy.predict_chunk(observation.image, observation.instruction, observation.state, method)
+        tokens = policy.last_trace.tokens
+        assert len(tokens) > 5 and [t.position for t in tokens] == list(range(len(tokens)))
+        assert all(t.tau is not None and t.active and policy.fast_slice.contains(t.token_id) for t in tokens[:5])
+        assert all(t.tau is None and not t.active for t in tokens[5:])
+        assert all(t.factor == "fast" for t in tokens)
+    assert method.controller.steps == 3  # the EMA folds once per model call
+    assert policy.last_trace.ema is not None and policy.last_trace.gamma != 1.0
+
+
+def test_vision_temperature_applies_inside_generate(policy, observation):
+    method = build_method("scale", sampled_positions=5)
+    method.controller.gamma = 2.0
+    module = policy.vision_attention_modules()[0]
+    seen = []
+
+    def query_scaling(m, args, kwargs, output):  # the queries q_proj hands the attention, over the plain projection
+        hidden = args[0] if args else kwargs["hidden_states"]
+        seen.append(float((m.q_proj(hidden) / torch.nn.functional.linear(hidden, m.q_proj.weight, m.q_proj.bias))
+                          .mean()))
+
+    handle = module.register_forward_hook(query_scaling, with_kwargs=True)
+    try:
+        policy.predict_chunk(observation.image, observation.instruction, observation.state, method)
+    finally:
+        handle.remove()
+    assert seen == [pytest.approx(1 / 2.0)] and not module.q_proj._forward_hooks
+    assert policy.last_trace.gamma == 2.0
+
+
+def test_structural_tokens_are_greedy_and_untraced(policy, observation, monkeypatch):
+    """Logits whose top choices spell "Action: ", two FAST tokens, then "|": only the FAST ones get the slice."""
+    fast = policy.fast_slice.start + 3
+    tops = [*policy.text.action_prefix_ids, fast, fast + 1, policy.text.end_id]
+    vocab = policy.config.vocab_size
+
+    def logits_for(step):
+        row = torch.zeros(vocab)
+        row[tops[step]] = 5.0
+        return row
+
+    state = {"step": 0}
+    monkeypatch.setattr(policy.model, "prefill", lambda prefixes: (logits_for(0)[None], None))
+
+    def extend(tokens, generation):
+        state["step"] += 1
+        return logits_for(state["step"])[None]
+
+    monkeypatch.setattr(policy.model, "extend", extend)
+    seen = []
+
+    def choose(position, logits, vocab_slice):
+        seen.append((position, vocab_slice))
+        return int(logits.argmax())
+
+    generated = policy.generator(policy.prepare(observation.image, observation.instruction, observation.state))(choose)
+    assert generated == tops
+    assert seen == [(0, None), (0, None), (0, None), (0, policy.fast_slice), (1, policy.fast_slice), (2, None)]
+    assert policy.fast_ids(generated) == [policy.config.vocab_size - 1 - policy.config.fast_skip_tokens - t
+                                          for t in (fast, fast + 1)]
+
+
+def test_openpi_format_without_an_action_prefix_decodes_to_zeros_and_counts(observation):
+    openpi = load("tiny", prompt_format="openpi")
+    prepared = openpi.prepare(observation.image, "Put_The Spoon", observation.state)
+    assert prepared.prompt.startswith("Task: put the spoon, State: ")
+    normalized = openpi.decode_actions([openpi.fast_slice.start, openpi.text.end_id])
+    np.testing.assert_array_equal(normalized, np.zeros((5, 7)))
+    assert openpi.missing_prefix == 1
+
+
+def test_bad_inputs_are_clear_errors(policy, observation):
+    with pytest.raises(ValueError, match="uint8 RGB"):
+        policy.predict_chunk(observation.image.astype(np.float32), observation.instruction, observation.state)
+    with pytest.raises(ValueError, match="uint8 RGB"):
+        policy.predict_chunk(observation.image[..., :2], observation.instruction, observation.state)
+    with pytest.raises(ValueError, match=r"\(8,\) vector"):
+        policy.predict_chunk(observation.image, observation.instruction, observation.state[:7])
+    with pytest.raises(ValueError, match="finite"):
+        policy.predict_chunk(observation.image, observation.instruction, np.full(8, np.nan))
+    with pytest.raises(ValueError, match="instruction must be a string"):
+        policy.predict_chunk(observation.image, None, observation.state)
+    with pytest.raises(ValueError, match="no default checkpoint"):
+        load()
+    with pytest.raises(CheckpointNotFoundError):
+        load("/no/such/pi0fast/folder")
+    with pytest.raises(ValueError, match="execute_steps"):
+        load("tiny", execute_steps=6)
+    with pytest.raises(ValueError, match="unknown π0-FAST setting"):
+        load("tiny", prompt_style="openpi")
+    with pytest.raises(ValueError, match="unknown prompt_format"):
+        load("tiny", prompt_format="chat")
+    with pytest.raises(ValueError, match="unknown dtype"):
+        load("tiny", dtype="float8")
