@@ -38,8 +38,10 @@ from scipy.stats import mannwhitneyu
 from sklearn.metrics import roc_auc_score
 
 from simpler_scale.compare import Z_95, wilson_interval
-from simpler_scale.results.episodes import EPISODE_KEY, GROUP_COLUMNS, PARQUET_FILE, ordered_tasks
-from simpler_scale.results.steps import STEPS_FOLDER, read_steps
+from simpler_scale.results.episodes import EPISODE_KEY, GROUP_COLUMNS
+from simpler_scale.results.folder import PARQUET_FILE, STEPS_FOLDER
+from simpler_scale.results.steps import read_steps
+from simpler_scale.results.summary import ordered_tasks
 
 ALL_TASKS = "all"
 PREDICTORS = ("u_mean", "u_max", "1-p_max_mean")

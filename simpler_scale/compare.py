@@ -34,15 +34,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from simpler_scale.results.episodes import (
-    EPISODE_KEY,
-    EPISODES_FILE,
-    GROUP_COLUMNS,
-    ResultsStore,
-    ordered_tasks,
-    summarize,
-    summary_markdown,
-)
+from simpler_scale.results.episodes import EPISODE_KEY, GROUP_COLUMNS, ResultsStore
+from simpler_scale.results.folder import EPISODES_FILE
+from simpler_scale.results.summary import ordered_tasks, summarize, summary_markdown
 
 Z_95 = 1.959963984540054  # the standard normal's 97.5 % quantile
 ALL_TASKS = "all"

@@ -30,6 +30,7 @@ from simpler_scale.evaluation.config import (
     resolve_checkpoint_alias,
 )
 from simpler_scale.evaluation.recording import DEFAULT_VIEWER_URL
+from simpler_scale.results.folder import FolderError, prepare_folder
 
 log = logging.getLogger("simpler_scale")
 
@@ -159,7 +160,7 @@ def main(argv: list[str] | None = None) -> int:
     previous = signal.signal(signal.SIGTERM, _raise_terminated)
     try:
         return _run(args, argv if argv is not None else sys.argv[1:])
-    except (UsageError, ConfigError, MethodError, run_folder.RunFolderError, *_loading_errors()) as error:
+    except (UsageError, ConfigError, MethodError, FolderError, *_loading_errors()) as error:
         print(f"error: {' '.join(str(error).split())}", file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt as interruption:
@@ -193,7 +194,7 @@ def _run(args: argparse.Namespace, argv: list[str]) -> int:
 
     tasks = [envs.get_task(name) for name in config["tasks"]]
     specs = plan_episodes(tasks, config["episodes"], config["seeds"], envs.parse_episodes)
-    out = run_folder.prepare(args.out or default_out(config))
+    out = prepare_folder(args.out or default_out(config))
     with run_folder.RunLock(out):
         store = ResultsStore(out)
         done = store.done_keys()
@@ -213,7 +214,7 @@ def execute(config: dict, digest: str, specs: list, out: Path, rerun_connect: st
     from envs.batched import EnvWorkerError
     from envs.bridge import maniskill_assets
     from simpler_scale.evaluation.executors import ExecutorError, RunJob, WorkerHolder, execute_jobs
-    from simpler_scale.results.episodes import summary_markdown
+    from simpler_scale.results.summary import summary_markdown, write_tables
 
     log.info("assets: %s", maniskill_assets().source)
     job = RunJob(config, digest, out, specs, rerun_connect)
@@ -240,7 +241,7 @@ def execute(config: dict, digest: str, specs: list, out: Path, rerun_connect: st
         if holder is not None:
             holder.close()
         if store.path.exists():
-            print(summary_markdown(store.write_tables()), file=sys.stdout)
+            print(summary_markdown(write_tables(store)), file=sys.stdout)
             log.info("results: %s", out)
     return 0
 

@@ -30,6 +30,8 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 
 from simpler_scale.core.methods import MethodError
 from simpler_scale.evaluation.config import ConfigError, available_policies
+from simpler_scale.results.folder import FolderError, prepare_folder
+from simpler_scale.results.summary import write_tables
 
 log = logging.getLogger("simpler_scale")
 
@@ -188,10 +190,10 @@ def claim_folders(planned: list[PlannedRun], locks: contextlib.ExitStack) -> Non
     for run_ in planned:
         job = run_.job
         try:
-            run_folder.prepare(job.run_dir)
+            prepare_folder(job.run_dir)
             locks.enter_context(run_folder.RunLock(job.run_dir))
             saved = run_folder.check_compatible(job.run_dir, job.config, job.config_hash, len(job.store.done_keys()))
-        except run_folder.RunFolderError as error:
+        except FolderError as error:
             raise SweepError(f"{error} (a sweep re-run must keep each run's configuration)") from None
         plans.append(run_folder.covered_plan(saved, job.config, envs.parse_episodes, envs.get_task))
     for run_, plan in zip(planned, plans, strict=True):
@@ -215,7 +217,7 @@ def _episode_log(job) -> logging.Logger:
 def sweep_table(planned: list[PlannedRun]) -> pd.DataFrame:
     """The paper's Table 3 layout: per block the greedy row, then "+ method" rows; mean ± sample std over seeds
     (``results.summarize`` of each run folder)."""
-    from simpler_scale.results.episodes import summarize
+    from simpler_scale.results.summary import summarize
 
     rows = []
     for block in dict.fromkeys(p.block for p in planned):
@@ -231,7 +233,7 @@ def sweep_table(planned: list[PlannedRun]) -> pd.DataFrame:
 
 
 def table_markdown(table: pd.DataFrame) -> str:
-    from simpler_scale.results.episodes import AVERAGE, _cell, ordered_tasks
+    from simpler_scale.results.summary import AVERAGE, format_cell, ordered_tasks
 
     tasks = ordered_tasks(c for c in table.columns if f"{c}_std" in table.columns and c != AVERAGE
                           and not c.startswith("any_step_"))
@@ -242,7 +244,7 @@ def table_markdown(table: pd.DataFrame) -> str:
     for _, row in table.iterrows():
         cells = [row["block"] if row["block"] != previous else "", row["row"], str(row["seeds"]),
                  str(row["episodes"])]
-        cells += [_cell(row[name], row[f"{name}_std"]) for name in [*tasks, AVERAGE]]
+        cells += [format_cell(row[name], row[f"{name}_std"]) for name in [*tasks, AVERAGE]]
         lines.append("| " + " | ".join(cells) + " |")
         previous = row["block"]
     return "\n".join(lines)
@@ -293,7 +295,7 @@ def plot_table(planned: list[PlannedRun], path: Path) -> None:
     import matplotlib.pyplot as plt
 
     from simpler_scale.compare import success_rates
-    from simpler_scale.results.episodes import AVERAGE, ordered_tasks
+    from simpler_scale.results.summary import AVERAGE, ordered_tasks
 
     frames = {id(p): p.job.store.frame() for p in planned}
     blocks = [b for b in dict.fromkeys(p.block for p in planned) if any(len(frames[id(p)]) for p in planned
@@ -325,7 +327,7 @@ def write_outputs(planned: list[PlannedRun], out: Path) -> str:
     """Each run folder's own tables, then the sweep's table.md/.csv, deltas.md and table.png; returns table.md."""
     for run in planned:
         if run.job.store.path.exists():
-            run.job.store.write_tables()
+            write_tables(run.job.store)
     table = sweep_table(planned)
     markdown = table_markdown(table) if len(table) else "(no finished episodes yet)"
     (out / TABLE_MARKDOWN).write_text(markdown + "\n")

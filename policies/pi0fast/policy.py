@@ -40,15 +40,8 @@ from policies.pi0fast.processing import (
 )
 from simpler_scale.core.attention import AttentionTemperature
 from simpler_scale.core.decoding import greedy
-from simpler_scale.core.methods import (
-    BatchChooser,
-    Chooser,
-    DecodingMethod,
-    Greedy,
-    MethodBatch,
-    StepTrace,
-    one_episode,
-)
+from simpler_scale.core.methods import BatchChooser, Chooser, DecodingMethod, Greedy, MethodBatch, one_episode
+from simpler_scale.core.traces import StepTrace
 from simpler_scale.core.types import Observation
 from simpler_scale.core.vocab import VocabSlice
 
@@ -90,7 +83,7 @@ class Pi0FastPolicy:
             raise ValueError(f"the FAST ids (PaliGemma ids [{start}, {stop})) overlap the text tokens the policy relies "
                              f"on; vocab_size {config.vocab_size} is too small for {fast_tokenizer.bpe_vocab_size} "
                              f"FAST ids")
-        self.fast_slice = VocabSlice.from_range("fast", start, stop)
+        self.fast_slice = VocabSlice("fast", start, stop)
         self.attention = AttentionTemperature(model.vision_attention_modules())
         self.missing_prefix = 0  # generations without the "Action:" part their format requires (decoded to zeros)
         self.reset()

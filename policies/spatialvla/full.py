@@ -24,8 +24,6 @@ ARCHITECTURE = "spatialvla-4b-224"
 CHECKPOINT = "random-full"
 BRIDGE_WORDS = ("put", "the", "spoon", "on", "towel", "carrot", "plate", "stack", "green", "block", "yellow",
                 "eggplant", "into", "basket")
-STAND_IN_NOTE = ("stand-in tokenizer (real vocabulary size and added-token ids; the Gemma tokenizer.json is not "
-                 "available offline) and random weights")
 
 
 def full_config() -> SpatialVLAConfig:

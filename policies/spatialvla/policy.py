@@ -24,15 +24,8 @@ from policies.spatialvla.processing import (
     SpatialVLAProcessor,
 )
 from simpler_scale.core.attention import AttentionTemperature
-from simpler_scale.core.methods import (
-    BatchChooser,
-    Chooser,
-    DecodingMethod,
-    MethodBatch,
-    StepTrace,
-    build_method,
-    one_episode,
-)
+from simpler_scale.core.methods import BatchChooser, Chooser, DecodingMethod, MethodBatch, build_method, one_episode
+from simpler_scale.core.traces import StepTrace
 from simpler_scale.core.types import Observation
 
 DEFAULT_CHECKPOINT = "IPEC-COMMUNITY/spatialvla-4b-224-pt"

@@ -77,7 +77,7 @@ class ActionTokenizer:
         self.rotation_shape = tuple(len(e) - 1 for e in self.rotation_edges)
         sizes = (int(np.prod(self.translation_shape)), int(np.prod(self.rotation_shape)), self.gripper_bins)
         starts = np.cumsum((begin_id, *sizes))
-        self.slices = tuple(VocabSlice.from_range(factor, int(start), int(stop))
+        self.slices = tuple(VocabSlice(factor, int(start), int(stop))
                             for factor, start, stop in zip(FACTORS, starts[:-1], starts[1:], strict=True))
         self.size = sum(sizes)
 

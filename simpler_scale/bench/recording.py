@@ -25,7 +25,7 @@ from pathlib import Path
 
 import numpy as np
 
-from simpler_scale.core.methods import StepTrace, TokenTrace
+from simpler_scale.core.traces import StepTrace, TokenTrace
 from simpler_scale.evaluation.recording import (
     HEATMAP_JPEG_QUALITY,
     IMAGE_JPEG_QUALITY,

@@ -20,7 +20,7 @@ import time
 import numpy as np
 
 from simpler_scale.bench.recording import env_stepper, step_trace
-from simpler_scale.evaluation.worker import StepRecord
+from simpler_scale.core.traces import StepRecord
 from simpler_scale.results.steps import StepsStore
 
 GOAL_SHARE = 0.02

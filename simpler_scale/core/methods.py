@@ -31,7 +31,6 @@ from __future__ import annotations
 
 import inspect
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
 import torch
@@ -39,6 +38,7 @@ import torch
 from simpler_scale.core.attention import AttentionTemperature
 from simpler_scale.core.controller import AttentionController
 from simpler_scale.core.decoding import adaptive_temperature, greedy, sample_temperature, top_k_logits, top_p_logits
+from simpler_scale.core.traces import StepTrace, TokenTrace
 from simpler_scale.core.uncertainty import DEFAULT_EPS, NORMALIZED_METRICS, self_uncertainty
 from simpler_scale.core.vocab import VocabSlice
 
@@ -56,29 +56,6 @@ def one_episode(choose: Chooser) -> BatchChooser:
         return [choose(positions[0], logits[0], vocabs[0])]
 
     return choose_batch
-
-
-@dataclass(frozen=True)
-class TokenTrace:
-    position: int
-    factor: str
-    token_id: int
-    u: float  # self-uncertainty over the position's slice
-    tau: float | None  # sampling temperature; None when the token was taken greedily
-    active: bool  # inside ``sampled_positions``: counted in the step uncertainty
-    p_max: float  # top-1 probability over the position's slice
-
-
-@dataclass
-class StepTrace:
-    """Everything one model call decided for one episode: what the recorder draws and the results summarise."""
-
-    gamma: float  # vision temperature applied during this call
-    tokens: list[TokenTrace] = field(default_factory=list)
-    u: float | None = None  # step uncertainty u_t
-    ema: float | None = None  # ū_t after this step
-    delta: float | None = None  # Δu_t = u_t − ū_{t−1}
-    probe: StepTrace | None = None  # the two-step oracle's γ = 1 pass
 
 
 class MethodError(ValueError):

@@ -8,7 +8,8 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 from torch import nn
 
-from simpler_scale.core.methods import DecodingMethod, StepTrace
+from simpler_scale.core.methods import DecodingMethod
+from simpler_scale.core.traces import StepTrace
 from simpler_scale.core.types import Observation
 
 

@@ -37,7 +37,7 @@ import rerun.blueprint as rrb
 from simpler_scale.core.types import ACTION_COMPONENTS
 
 if TYPE_CHECKING:
-    from simpler_scale.core.methods import StepTrace
+    from simpler_scale.core.traces import StepTrace
 
 log = logging.getLogger(__name__)
 

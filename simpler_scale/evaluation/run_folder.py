@@ -22,27 +22,15 @@ from typing import Any
 import yaml
 
 from simpler_scale.evaluation.config import decisive_settings, settings_difference
+from simpler_scale.results.folder import FolderError, fsync_folder, write_atomically
 
 LOCK_FILE = ".lock"
 CONFIG_FILE = "config.yaml"
 PLAN_KEYS = ("tasks", "episodes", "seeds")
 
 
-class RunFolderError(Exception):
+class RunFolderError(FolderError):
     """The run folder cannot be used as asked (exit code 2); the message says why and what to do."""
-
-
-def prepare(out: Path) -> Path:
-    """Creates ``out`` (and parents), or explains in one line why it cannot be a run folder."""
-    if out.exists() and not out.is_dir():
-        raise RunFolderError(f"--out {out} is a file, not a folder; choose another --out")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as error:
-        raise RunFolderError(f"--out {out} cannot be created ({error.strerror or error}); choose another --out") from None
-    if not os.access(out, os.W_OK | os.X_OK):
-        raise RunFolderError(f"--out {out} is not writable; choose another --out")
-    return out
 
 
 class RunLock:
@@ -144,7 +132,6 @@ def covered_plan(saved: dict[str, Any] | None, config: dict[str, Any], parse_epi
 
 def claim(run_dir: Path, config: dict[str, Any], digest: str, plan: dict[str, Any]) -> None:
     """Writes ``config.yaml`` atomically: the configuration, the covered plan, the hash."""
-    path = run_dir / CONFIG_FILE
-    temporary = path.with_suffix(".tmp")
-    temporary.write_text(yaml.safe_dump({**config, **plan, "config_hash": digest}, sort_keys=False))
-    temporary.replace(path)
+    text = yaml.safe_dump({**config, **plan, "config_hash": digest}, sort_keys=False)
+    write_atomically(run_dir / CONFIG_FILE, lambda temp_path: temp_path.write_text(text))
+    fsync_folder(run_dir)

@@ -21,9 +21,8 @@ from typing import Any
 import numpy as np
 
 from simpler_scale.core.attention import AttentionMapCapture
-from simpler_scale.core.methods import StepTrace
+from simpler_scale.core.traces import StepRecord, episode_statistics
 from simpler_scale.evaluation.recording import EpisodeRecorder
-from simpler_scale.results.steps import p_max_mean
 
 log = logging.getLogger("simpler_scale")
 
@@ -53,16 +52,6 @@ class RunIdentity:
     method: str
     config_hash: str
     asset_source: str
-
-
-@dataclass
-class StepRecord:
-    """One executed env step of an episode."""
-
-    step: int  # 0-based env step index
-    trace: StepTrace | None  # the model call that produced this step's action; None when served from a queue
-    action: np.ndarray  # (7,) executed env action
-    info: dict  # asdict(envs.StepInfo)
 
 
 @dataclass
@@ -110,8 +99,6 @@ class _Episode:
 
     def row(self, identity: RunIdentity, sim_seconds: float, decode_failures: int) -> dict[str, Any]:
         infos = [s.info for s in self.steps]
-        traces = [s.trace for s in self.steps if s.trace is not None]
-        us = [t.u for t in traces if t.u is not None]
         last = infos[-1]
         return {
             **asdict(identity),
@@ -123,11 +110,7 @@ class _Episode:
             "any_grasped": bool(last["is_src_obj_grasped"]),
             "any_consecutive_grasp": bool(last["consecutive_grasp"]),
             "steps": len(self.steps),
-            "u_mean": float(np.mean(us)) if us else None,
-            "u_max": float(np.max(us)) if us else None,
-            "gamma_mean": float(np.mean([t.gamma for t in traces])) if traces else None,
-            "p_max_mean": p_max_mean(traces),
-            "model_calls": len(traces),
+            **episode_statistics(self.steps),
             "decode_failures": decode_failures,
             "sim_seconds": sim_seconds,
             "policy_seconds": self.policy_seconds,

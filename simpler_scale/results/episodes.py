@@ -1,4 +1,4 @@
-"""The episode table of a run folder: an append-only, crash-safe store, and the paper-layout summary.
+"""The episode table of a run folder: an append-only, crash-safe store of one row per finished episode.
 
 ``episodes.jsonl`` holds one JSON object per finished episode. Each append is a single ``write`` of one complete line
 followed by ``fsync``, and returns only then, so a kill -9 at any moment leaves every earlier episode intact and at
@@ -6,13 +6,7 @@ most a torn tail (part of the row being written, without its newline). Readers i
 episode never finished, and a resumed run redoes it; the next append cuts the torn tail away, so the file stays one
 complete row per line (a line that still does not parse, e.g. after disk corruption, is skipped and counted). The
 derived tables (``episodes.parquet``, ``summary.md``, ``summary.csv``) are rewritten whole from the JSONL, each
-atomically (temp file, fsync, ``os.replace``).
-
-Summary statistics: for each (policy, checkpoint, method) and each seed, the success rate (%) per task over that
-seed's episodes, and the seed's average over the group's tasks (a seed missing one of them has no average); then the
-mean and the *sample* standard deviation (ddof = 1) of those per-seed rates across seeds. With one seed the std is
-undefined: NaN in the CSV, omitted (no "±") in the Markdown. The same block is repeated for success at *any* step
-(an episode whose ``first_success_step`` is set), labelled as such; the paper reports final-step success.
+atomically (``results.folder.write_atomically``) by ``results.summary.write_tables``.
 """
 
 from __future__ import annotations
@@ -22,22 +16,18 @@ import json
 import logging
 import math
 import os
-import threading
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pandas as pd
 import pyarrow as pa
-import pyarrow.parquet as pq
+
+from simpler_scale.results.folder import EPISODES_FILE, fsync_folder
 
 log = logging.getLogger(__name__)
 
-EPISODES_FILE = "episodes.jsonl"
-PARQUET_FILE = "episodes.parquet"
-SUMMARY_MARKDOWN = "summary.md"
-SUMMARY_CSV = "summary.csv"
 
 COLUMN_TYPES: dict[str, pa.DataType] = {
     "policy": pa.string(), "checkpoint": pa.string(), "method": pa.string(), "config_hash": pa.string(),
@@ -54,15 +44,6 @@ other, and ``pd.read_parquet([run_a, run_b])`` reads runs of different policies 
 ROW_COLUMNS = tuple(COLUMN_TYPES)
 GROUP_COLUMNS = ("policy", "checkpoint", "method")
 EPISODE_KEY = ("task", "episode_id", "seed")
-TASK_ORDER = ("spoon", "carrot", "cube", "eggplant")  # the paper's column order
-AVERAGE = "average"
-ANY_STEP_PREFIX = "any_step_"
-
-
-def ordered_tasks(tasks: Iterable[str]) -> list[str]:
-    """The paper's task order, then any other task names alphabetically."""
-    present = set(tasks)
-    return [t for t in TASK_ORDER if t in present] + sorted(present - set(TASK_ORDER))
 
 
 def _plain(value: Any) -> Any:
@@ -80,30 +61,6 @@ def _plain(value: Any) -> Any:
     if isinstance(value, list | tuple | np.ndarray):
         return [_plain(v) for v in value]
     return value
-
-
-def write_atomically(path: Path, write: Callable[[Path], None]) -> None:
-    """Writes via ``write(temp_path)`` in the same folder, fsyncs, then renames over ``path``.
-
-    The temp name is unique per process and thread; it is created by ``write`` itself, so the file gets the usual
-    permissions (mkstemp's would be 0600)."""
-    temp_path = path.with_name(f".{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
-    try:
-        write(temp_path)
-        with open(temp_path, "rb") as handle:
-            os.fsync(handle.fileno())
-        os.replace(temp_path, path)
-    finally:
-        temp_path.unlink(missing_ok=True)
-
-
-def fsync_folder(folder: Path) -> None:
-    """Makes the folder's entries (a created or renamed file) durable."""
-    fd = os.open(folder, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
 
 
 class DuplicateEpisodeError(ValueError):
@@ -191,17 +148,6 @@ class ResultsStore:
         """(task, episode_id, seed) of every finished episode: what a resumed run skips."""
         return {_row_key(row)[len(GROUP_COLUMNS):] for row in self.rows()}
 
-    def write_tables(self) -> pd.DataFrame:
-        """Rewrites ``episodes.parquet``, ``summary.md`` and ``summary.csv`` from the JSONL; returns the summary."""
-        frame = self.frame()
-        summary = summarize(frame)
-        self.run_dir.mkdir(parents=True, exist_ok=True)
-        write_atomically(self.run_dir / PARQUET_FILE, lambda p: pq.write_table(parquet_table(frame), p))
-        write_atomically(self.run_dir / SUMMARY_CSV, lambda p: summary.to_csv(p, index=False))
-        markdown = summary_markdown(summary)
-        write_atomically(self.run_dir / SUMMARY_MARKDOWN, lambda p: p.write_text(markdown + "\n"))
-        return summary
-
 
 def _row_key(row: Mapping[str, Any]) -> tuple:
     """(policy, checkpoint, method, task, episode_id, seed) of a row."""
@@ -228,59 +174,3 @@ def rows_to_frame(rows: list[Mapping[str, Any]]) -> pd.DataFrame:
     return frame
 
 
-def _rate_columns(tasks: list[str], prefix: str = "") -> list[str]:
-    names = [f"{prefix}{task}" for task in [*tasks, AVERAGE]]
-    return [column for name in names for column in (name, f"{name}_std")]
-
-
-def summarize(frame: pd.DataFrame) -> pd.DataFrame:
-    """One row per (policy, checkpoint, method): ``seeds``, ``episodes``, then for each task (paper order) and the
-    ``average`` the mean success rate % over seeds and ``<name>_std``; the same with ``any_step_`` prefixed for
-    success at any step. See the module docstring for the statistics."""
-    tasks = ordered_tasks(frame["task"].unique()) if len(frame) else []
-    columns = [*GROUP_COLUMNS, "seeds", "episodes", *_rate_columns(tasks), *_rate_columns(tasks, ANY_STEP_PREFIX)]
-    if not len(frame):
-        return pd.DataFrame(columns=columns)
-    frame = frame.assign(any_step_success=frame["first_success_step"].notna() | frame["success"].astype(bool))
-    rows = []
-    for keys, group in frame.groupby(list(GROUP_COLUMNS), sort=False, dropna=False):
-        row: dict[str, Any] = dict(zip(GROUP_COLUMNS, keys, strict=True))
-        row["seeds"], row["episodes"] = group["seed"].nunique(), len(group)
-        group_tasks = ordered_tasks(group["task"].unique())
-        for outcome, prefix in (("success", ""), ("any_step_success", ANY_STEP_PREFIX)):
-            per_seed = group.pivot_table(index="seed", columns="task", values=outcome, aggfunc="mean") * 100.0
-            per_seed = per_seed.reindex(columns=group_tasks)
-            per_seed[AVERAGE] = per_seed.mean(axis=1, skipna=False)
-            for name in [*group_tasks, AVERAGE]:
-                rates = per_seed[name].dropna()
-                row[f"{prefix}{name}"] = rates.mean() if len(rates) else math.nan
-                row[f"{prefix}{name}_std"] = rates.std(ddof=1) if len(rates) > 1 else math.nan
-        rows.append(row)
-    return pd.DataFrame(rows).reindex(columns=columns)
-
-
-def _cell(mean: float, std: float) -> str:
-    if pd.isna(mean):
-        return ""
-    return f"{mean:.1f}" if pd.isna(std) else f"{mean:.1f} ± {std:.1f}"
-
-
-def summary_markdown(summary: pd.DataFrame, labels: Sequence[str] = GROUP_COLUMNS) -> str:
-    """The summary as two Markdown tables (final-step success, then any-step success), "mean ± std" over seeds.
-
-    ``labels`` are the leading identifying columns (``compare`` adds its ``run`` column)."""
-    counts = ("seeds", "episodes")
-    tasks = ordered_tasks(c for c in summary.columns if c not in (*labels, *counts, AVERAGE)
-                          and not c.endswith("_std") and not c.startswith(ANY_STEP_PREFIX))
-    sections = []
-    for title, prefix in (("Success rate (%), final step, mean ± sample std over seeds", ""),
-                          ("Success rate (%) at ANY step (not the paper's metric), mean ± sample std over seeds",
-                           ANY_STEP_PREFIX)):
-        header = [*labels, *counts, *tasks, AVERAGE]
-        lines = [f"### {title}", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-        for _, row in summary.iterrows():
-            cells = [str(row[c]) for c in (*labels, *counts)]
-            cells += [_cell(row[f"{prefix}{name}"], row[f"{prefix}{name}_std"]) for name in [*tasks, AVERAGE]]
-            lines.append("| " + " | ".join(cells) + " |")
-        sections.append("\n".join(lines))
-    return "\n\n".join(sections)

@@ -23,21 +23,17 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from simpler_scale.core.traces import StepRecord
 from simpler_scale.core.types import ACTION_COMPONENTS
-from simpler_scale.results.episodes import fsync_folder, write_atomically
+from simpler_scale.results.folder import STEPS_FOLDER, fsync_folder, write_atomically
 
-if TYPE_CHECKING:  # for annotations only: the analysis reads the table without importing torch
-    from simpler_scale.core.methods import StepTrace
-    from simpler_scale.evaluation.worker import StepRecord
-
-STEPS_FOLDER = "steps.parquet"
 EPISODE_COLUMNS = ("policy", "checkpoint", "method", "task", "episode_id", "seed")
 TRACE_COLUMNS = ("u", "ema", "delta", "gamma")
 TOKEN_FIELDS = {  # list column -> (TokenTrace attribute, element type)
@@ -62,13 +58,6 @@ STEPS_SCHEMA = pa.schema(
     + [(name, pa.bool_()) for name in FLAG_COLUMNS]
     + [("elapsed_steps", pa.int64())]
 )
-
-
-def p_max_mean(traces: Iterable[StepTrace | None]) -> float | None:
-    """The episode's mean top-1 probability over the active tokens of its model calls (the paper's confidence
-    measure); None when no call traced an active token (e.g. the scripted expert)."""
-    values = [token.p_max for trace in traces if trace is not None for token in trace.tokens if token.active]
-    return float(np.mean(values)) if values else None
 
 
 def step_table(episode: Mapping[str, Any], steps: Sequence[StepRecord]) -> pa.Table:

@@ -13,10 +13,10 @@ import pytest
 from sklearn.metrics import roc_auc_score
 
 from simpler_scale.analyze import FIGURES, analyze, auroc, bootstrap_interval, load_run, main, over_time, pmax_bins
-from simpler_scale.core.methods import StepTrace, TokenTrace
-from simpler_scale.evaluation.worker import StepRecord
+from simpler_scale.core.traces import StepRecord, StepTrace, TokenTrace
 from simpler_scale.results.episodes import ROW_COLUMNS, ResultsStore
 from simpler_scale.results.steps import StepsStore
+from simpler_scale.results.summary import write_tables
 
 STEPS = 4
 
@@ -40,7 +40,7 @@ def make_run(run_dir: Path, episodes: list[dict], method: str = "scale") -> Path
         steps.write(keys, records)
         called = {"u_mean": u, "u_max": u, "gamma_mean": 1.5, "p_max_mean": episode["p_max"]} if call_every else {}
         results.append({**dict.fromkeys(ROW_COLUMNS), **keys, "success": episode["success"], **called})
-    results.write_tables()
+    write_tables(results)
     return run_dir
 
 

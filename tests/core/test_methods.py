@@ -11,7 +11,7 @@ from simpler_scale.core.uncertainty import self_uncertainty
 from simpler_scale.core.vocab import VocabSlice
 
 VOCAB = 48
-SLICES = [VocabSlice.from_range("alpha", 10, 22), VocabSlice.from_range("beta", 22, 40)]
+SLICES = [VocabSlice("alpha", 10, 22), VocabSlice("beta", 22, 40)]
 TABLE = torch.randn(VOCAB + 1, VOCAB, generator=torch.Generator().manual_seed(0)) * 3
 TABLE[:, 5] += 15.0  # the unconstrained argmax is often outside every slice, as with an untrained model
 

@@ -34,7 +34,7 @@ from simpler_scale.evaluation.recording import (
 STEPS = 9
 MODEL_EVERY = 3  # steps 0, 3, 6 call the model; the others are served from a queue (trace None)
 POSITIONS = 6
-SLICES = [VocabSlice.from_range(f, 10 * i, 10 * i + 10) for i, f in enumerate(("translation", "rotation", "gripper"))]
+SLICES = [VocabSlice(f, 10 * i, 10 * i + 10) for i, f in enumerate(("translation", "rotation", "gripper"))]
 META = {"policy": "spatialvla", "checkpoint": "tiny", "method": "scale", "task": "carrot", "episode_id": 7, "seed": 1,
         "instruction": "put carrot on plate", "asset_source": "offline"}
 HOT_PATCH = (3, 12)  # (row, column) on the 16×16 grid

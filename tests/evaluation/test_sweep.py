@@ -137,9 +137,9 @@ def test_one_queue_grouped_by_checkpoint_skips_finished_episodes(tmp_path):
     order = [(jobs[i.job].label, [s.episode_id for s in i.specs]) for i in items]
     assert order == [("spatialvla_tiny_greedy", [0, 2]), ("spatialvla_tiny_scale", [0, 1]),
                      ("spatialvla_tiny_scale", [2]), ("pi0fast_tiny_greedy", [0, 1]), ("pi0fast_tiny_greedy", [2])]
-    from simpler_scale.evaluation.executors import settings_key
+    from simpler_scale.evaluation.executors import replica_key
 
-    pi0fast = settings_key(jobs, items[3])
+    pi0fast = replica_key(jobs[items[3].job].config)
     queue = list(items)
     assert take_next(queue, jobs, pi0fast) is items[3], "a worker holding pi0-FAST keeps playing pi0-FAST"
     assert take_next(queue, jobs, None) is items[0]

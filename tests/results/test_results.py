@@ -15,15 +15,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from simpler_scale.results.episodes import (
-    EPISODES_FILE,
-    ROW_COLUMNS,
-    DuplicateEpisodeError,
-    ResultsStore,
-    rows_to_frame,
-    summarize,
-    summary_markdown,
-)
+from simpler_scale.results.episodes import ROW_COLUMNS, DuplicateEpisodeError, ResultsStore, rows_to_frame
+from simpler_scale.results.folder import EPISODES_FILE
+from simpler_scale.results.summary import summarize, summary_markdown, write_tables
 
 
 def row(task="carrot", episode_id=0, seed=0, success=False, first_success_step=None, method="greedy", **extra):
@@ -212,7 +206,7 @@ def test_write_tables_writes_parquet_csv_and_markdown_atomically(tmp_path):
     store = ResultsStore(tmp_path)
     for values in hand_made_frame().to_dict("records"):
         store.append({k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in values.items()})
-    summary = store.write_tables()
+    summary = write_tables(store)
     parquet = pd.read_parquet(tmp_path / "episodes.parquet")
     assert len(parquet) == 28 and parquet["success"].sum() == 16
     assert parquet[["task", "episode_id", "seed"]].equals(store.frame()[["task", "episode_id", "seed"]])
@@ -242,7 +236,7 @@ def test_parquet_schema_is_declared_not_inferred(tmp_path):
     model.append(row(episode_id=0, success=True, first_success_step=41, u_mean=0.2, u_max=0.5, gamma_mean=1.1,
                      model_calls=60, decode_failures=0))
     for store in (expert, model):
-        store.write_tables()
+        write_tables(store)
     files = [expert.run_dir / "episodes.parquet", model.run_dir / "episodes.parquet"]
     schemas = [pq.read_schema(f) for f in files]
     assert schemas[0] == schemas[1]

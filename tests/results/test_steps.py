@@ -16,20 +16,13 @@ import pytest
 import torch
 
 import policies
-from simpler_scale.core.methods import StepTrace, TokenTrace, build_method
+from simpler_scale.core.methods import build_method
+from simpler_scale.core.traces import StepRecord, StepTrace, TokenTrace, p_max_mean
 from simpler_scale.core.vocab import VocabSlice
 from simpler_scale.evaluation.config import build_run_method, resolve
-from simpler_scale.evaluation.worker import StepRecord
 from simpler_scale.results.episodes import ResultsStore
-from simpler_scale.results.steps import (
-    STEPS_FOLDER,
-    STEPS_SCHEMA,
-    TOKEN_COLUMNS,
-    StepsStore,
-    p_max_mean,
-    part_name,
-    read_steps,
-)
+from simpler_scale.results.folder import STEPS_FOLDER
+from simpler_scale.results.steps import STEPS_SCHEMA, TOKEN_COLUMNS, StepsStore, part_name, read_steps
 from tests.policies.test_methods_on_policies import observations
 
 EPISODE = {"policy": "spatialvla", "checkpoint": "tiny", "method": "scale", "task": "carrot", "episode_id": 3,

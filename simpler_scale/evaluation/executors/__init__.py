@@ -93,10 +93,6 @@ def replica_key(config: dict[str, Any]) -> str:
     return repr(sorted(policy_settings(config).items()))
 
 
-def settings_key(jobs: list[RunJob], item: WorkItem) -> str:
-    return replica_key(jobs[item.job].config)
-
-
 def plan_work(jobs: list[RunJob], batch_size: int) -> list[WorkItem]:
     """The pending episodes of every job as work items: grouped by policy replica (in order of first appearance),
     then job, then task, in batches of ≤ ``batch_size`` (``runner.batches``)."""
@@ -110,7 +106,7 @@ def plan_work(jobs: list[RunJob], batch_size: int) -> list[WorkItem]:
 def take_next(queue: list[WorkItem], jobs: list[RunJob], loaded: str | None) -> WorkItem:
     """Pops the first item for the checkpoint a worker has ``loaded`` (so it keeps its replica), else the first."""
     for position, item in enumerate(queue):
-        if settings_key(jobs, item) == loaded:
+        if replica_key(jobs[item.job].config) == loaded:
             return queue.pop(position)
     return queue.pop(0)
 

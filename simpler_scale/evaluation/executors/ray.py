@@ -24,7 +24,7 @@ from simpler_scale.evaluation.executors import (
     RunJob,
     WorkerHolder,
     WorkItem,
-    settings_key,
+    replica_key,
     take_next,
 )
 
@@ -98,7 +98,7 @@ class RayExecutor:
             while idle and queue:
                 slot = idle.pop(0)
                 item = take_next(queue, jobs, slot.loaded)
-                slot.loaded = settings_key(jobs, item)
+                slot.loaded = replica_key(jobs[item.job].config)
                 running[slot.actor.play.remote(jobs[item.job], item.specs)] = (slot, item)
             [ready], _ = ray.wait(list(running), num_returns=1)
             slot, item = running.pop(ready)
