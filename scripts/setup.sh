@@ -69,7 +69,10 @@ setup_venv() {
   "$venv/bin/python" -m pip install -q --upgrade pip
   # torch first and pinned: an unpinned torch pulls a multi-GB CUDA build.
   "$venv/bin/python" -m pip install -q -c "$root/requirements.lock" torch
-  "$venv/bin/python" -m pip install -q -c "$root/requirements.lock" -e "$root[dev,ray]"
+  # setuptools notes "Editable installation." on every editable install, whatever pyproject.toml says; the packaging
+  # itself warns about nothing (tests/test_packaging.py), so that note is the one line silenced.
+  PYTHONWARNINGS="ignore:Editable installation" \
+    "$venv/bin/python" -m pip install -q -c "$root/requirements.lock" -e "$root[dev,ray]"
   echo "$want" >"$stamp"
 }
 
