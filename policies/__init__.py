@@ -1,6 +1,8 @@
 """Policy adapters, one folder per backbone. Each module offers ``load(checkpoint, device="cpu", dtype=None)``.
 
-Modules are imported on demand so that choosing one backbone never imports another's dependencies.
+Modules are imported on demand so that choosing one backbone never imports another's dependencies. Shared by the
+adapters: ``checkpoints`` (finding and checking one), ``chunking`` (action chunks to env steps), ``batching``,
+``bridge_io``, ``random_weights``. Of the project they import ``simpler_scale.core`` only (never ``envs``).
 """
 
 from __future__ import annotations

@@ -1,7 +1,9 @@
-"""simpler_scale: SIMPLER-WidowX evaluation of autoregressive VLA policies, and the SCALE test-time method.
+"""simpler_scale: SIMPLER-WidowX Bridge evaluation of autoregressive VLA policies, and the SCALE test-time method.
 
-The core (``uncertainty``, ``decoding``, ``scale``, ``methods``, ``attention``, ``ensemble``) is pure torch/numpy and
-knows no model; ``envs`` and ``policies`` meet it through the plain types in ``simpler_scale.core.types``.
+Imports point one way: ``core`` imports no project package; ``envs``, ``policies``, ``results`` import ``core``;
+``evaluation`` imports those four; ``analysis`` only ``results``. The entry points (``run``, ``sweep``, ``compare``,
+``analyze``, ``bench``) may import anything; nothing imports them. This file imports nothing: importing any
+subpackage runs it.
 """
 
 __version__ = "0.1.0"

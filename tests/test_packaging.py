@@ -93,6 +93,7 @@ def test_the_wheel_holds_every_module_and_data_file_and_nothing_else(wheel):
     assert tops == set(SHIPPED), f"the wheel's top-level entries are {sorted(tops)}, expected {sorted(SHIPPED)}"
 
 
+@pytest.mark.slow  # a fresh interpreter imports torch: 6 to 12 s on two busy cores
 def test_the_installed_wheel_imports_and_reads_its_configs(wheel, tmp_path):
     path, _ = wheel
     site = tmp_path / "site"
