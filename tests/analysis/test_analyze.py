@@ -12,7 +12,10 @@ import pandas as pd
 import pytest
 from sklearn.metrics import roc_auc_score
 
-from simpler_scale.analyze import FIGURES, analyze, auroc, bootstrap_interval, load_run, main, over_time, pmax_bins
+from simpler_scale.analysis.calibration import FIGURES, analyze, over_time, pmax_bins
+from simpler_scale.analysis.runs import load_run
+from simpler_scale.analysis.stats import auroc, bootstrap_interval
+from simpler_scale.analyze import main
 from simpler_scale.core.traces import StepRecord, StepTrace, TokenTrace
 from simpler_scale.results.episodes import ROW_COLUMNS, ResultsStore
 from simpler_scale.results.steps import StepsStore
@@ -69,7 +72,8 @@ def test_the_bootstrap_interval_contains_the_estimate_and_is_seeded():
 
 def test_success_by_p_max_uses_deciles_with_known_counts(tmp_path):
     p_max = np.linspace(0.01, 1.0, 100)
-    run = load_run(make_run(tmp_path / "run", [{"success": bool(p > 0.5), "p_max": float(p)} for p in p_max]))
+    run = load_run(make_run(tmp_path / "run", [{"success": bool(p > 0.5), "p_max": float(p)} for p in p_max]),
+                   steps=True)
     bins = pmax_bins(run)
     assert bins["bin"].tolist() == list(range(1, 11)) and (bins["episodes"] == 10).all()
     assert bins["successes"].tolist() == [0] * 5 + [10] * 5
@@ -78,14 +82,14 @@ def test_success_by_p_max_uses_deciles_with_known_counts(tmp_path):
     assert bins["ci_low"].iloc[-1] == pytest.approx(0.7225, abs=1e-4)  # and for 10 of 10
     few = pmax_bins(run, min_per_bin=30)  # 100 // 30: three quantile bins
     assert few["episodes"].tolist() == [34, 33, 33]
-    tied = load_run(make_run(tmp_path / "tied", [{"success": True, "p_max": 0.5}] * 30))
+    tied = load_run(make_run(tmp_path / "tied", [{"success": True, "p_max": 0.5}] * 30), steps=True)
     assert pmax_bins(tied)["episodes"].tolist() == [30]  # coinciding quantile edges collapse into one bin
 
 
 def test_over_time_averages_u_and_gamma_per_step_by_outcome(tmp_path):
     run = load_run(make_run(tmp_path / "run", [{"success": True, "p_max": 0.5, "u": 1.0},
                                                {"success": True, "p_max": 0.5, "u": 3.0},
-                                               {"success": False, "p_max": 0.5, "u": 7.0}]))
+                                               {"success": False, "p_max": 0.5, "u": 7.0}]), steps=True)
     series = over_time(run)
     success_u = series[(series["series"] == "u") & (series["outcome"] == "success")]
     assert success_u["step"].tolist() == list(range(STEPS)) and (success_u["mean"] == 2.0).all()
@@ -98,7 +102,8 @@ def test_over_time_averages_u_and_gamma_per_step_by_outcome(tmp_path):
 
 def test_steps_without_a_model_call_are_left_out_of_their_steps_mean(tmp_path):
     run = load_run(make_run(tmp_path / "run", [{"success": True, "p_max": 0.5, "u": 2.0, "call_every": 2},
-                                               {"success": True, "p_max": 0.5, "u": 4.0, "call_every": 1}]))
+                                               {"success": True, "p_max": 0.5, "u": 4.0, "call_every": 1}]),
+                   steps=True)
     series = over_time(run)
     u = series[series["series"] == "u"].set_index("step")
     assert u["mean"].tolist() == [3.0, 4.0, 3.0, 4.0] and u["episodes"].tolist() == [2, 1, 2, 1]

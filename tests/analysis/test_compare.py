@@ -9,14 +9,10 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from simpler_scale.compare import (
-    CompareError,
-    load_run,
-    main,
-    paired_difference_interval,
-    paired_table,
-    wilson_interval,
-)
+from simpler_scale.analysis.paired import paired_table
+from simpler_scale.analysis.runs import AnalysisError, load_run
+from simpler_scale.analysis.stats import paired_difference_interval, wilson_interval
+from simpler_scale.compare import main
 from simpler_scale.results.episodes import ROW_COLUMNS, ResultsStore
 
 
@@ -126,7 +122,7 @@ def test_cli_defaults_to_a_folder_in_the_baseline_run(runs):
 def test_duplicate_episode_keys_in_one_run_are_refused(tmp_path):
     folder = write_run(tmp_path / "mixed", "greedy", {("carrot", 0, 0): True})
     ResultsStore(folder).append(episode("carrot", 0, 0, False, "scale"))
-    with pytest.raises(CompareError, match="one method per run folder"):
+    with pytest.raises(AnalysisError, match="one method per run folder"):
         load_run(folder)
 
 
