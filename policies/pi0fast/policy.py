@@ -17,7 +17,6 @@ and each goes through ``policies.bridge_io.to_env_action``.
 from __future__ import annotations
 
 import logging
-from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -25,7 +24,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from policies.bridge_io import to_env_action
+from policies.chunking import ActionQueue, ChunkPolicyBase
 from policies.pi0fast.configuration import Pi0FastConfig
 from policies.pi0fast.fast_tokenizer import FASTTokenizer
 from policies.pi0fast.modeling import Pi0FastModel
@@ -40,8 +39,8 @@ from policies.pi0fast.processing import (
 )
 from simpler_scale.core.attention import AttentionTemperature
 from simpler_scale.core.decoding import greedy
-from simpler_scale.core.methods import BatchChooser, Chooser, DecodingMethod, Greedy, MethodBatch, one_episode
-from simpler_scale.core.traces import StepTrace
+from simpler_scale.core.methods import BatchChooser, DecodingMethod, MethodBatch
+from simpler_scale.core.policy import ChunkPrediction
 from simpler_scale.core.types import Observation
 from simpler_scale.core.vocab import VocabSlice
 
@@ -63,7 +62,7 @@ class PreparedInputs:
     prompt_mask: list[bool]
 
 
-class Pi0FastPolicy:
+class Pi0FastPolicy(ChunkPolicyBase):
     name = "pi0fast"
 
     def __init__(self, model: Pi0FastModel, config: Pi0FastConfig, text_tokenizer: TextTokenizer,
@@ -86,26 +85,12 @@ class Pi0FastPolicy:
         self.fast_slice = VocabSlice("fast", start, stop)
         self.attention = AttentionTemperature(model.vision_attention_modules())
         self.missing_prefix = 0  # generations without the "Action:" part their format requires (decoded to zeros)
+        self.last_generated_batch: list[list[int]] = []  # PaliGemma ids of the latest model call, per sample
         self.reset()
 
     # ------------------------------------------------------------------------------------------- the Policy API
-    @property
-    def decode_failures(self) -> int:
-        """Model calls whose tokens did not decode to a chunk (zeros were executed instead), since loading."""
-        return self.fast.counts.failures + self.missing_prefix
-
-    def reset(self, episodes: int = 1) -> None:
-        """Starts ``episodes`` episodes played side by side, each with its own action queue."""
-        self._queues: list[deque[np.ndarray]] = [deque() for _ in range(episodes)]
-        self.greedy = [Greedy() for _ in range(episodes)]
-        self.last_traces: list[StepTrace | None] = [None] * episodes
-        self.episode_decode_failures = [0] * episodes  # per episode, since reset: see ``decode_failures``
-        self.last_generated_batch: list[list[int]] = []  # PaliGemma ids of the latest model call, per sample
-
-    @property
-    def last_trace(self) -> StepTrace | None:
-        """The first episode's latest decision (the whole story when one episode is played)."""
-        return self.last_traces[0]
+    def new_executor(self) -> ActionQueue:
+        return ActionQueue(self.execute_steps)
 
     @property
     def last_generated(self) -> list[int] | None:
@@ -115,82 +100,30 @@ class Pi0FastPolicy:
     def vision_attention_modules(self) -> list[nn.Module]:
         return self.model.vision_attention_modules()
 
-    def act_batch(self, observations: Sequence[Observation], methods: Sequence[DecodingMethod] | None = None
-                  ) -> np.ndarray:
-        """The (B, 7) env actions of the B episodes started by ``reset(B)``; the model runs, in one batched call,
-        for the episodes whose executed part of the last chunk is used up."""
-        if len(observations) != len(self._queues):
-            raise ValueError(f"{len(observations)} observations for {len(self._queues)} episodes; call "
-                             f"reset({len(observations)}) first")
-        methods = list(methods or self.greedy)
-        calling = [b for b, queue in enumerate(self._queues) if not queue]
-        self.last_traces = [None] * len(observations)
-        if calling:
-            chunks, traces, failures = self._predict([observations[b].image for b in calling],
-                                                     [observations[b].instruction for b in calling],
-                                                     [observations[b].state for b in calling],
-                                                     [methods[b] for b in calling])
-            for b, chunk, trace, failed in zip(calling, chunks, traces, failures, strict=True):
-                self._queues[b].extend(chunk[: self.execute_steps])
-                self.last_traces[b] = trace
-                self.episode_decode_failures[b] += failed
-        return np.stack([to_env_action(queue.popleft()) for queue in self._queues])
-
-    def act(self, observation: Observation, method: DecodingMethod | None = None) -> np.ndarray:
-        """The 7-D env action of the one episode started by ``reset()``."""
-        return self.act_batch([observation], None if method is None else [method])[0]
-
-    def predict_chunks(self, images: Sequence[np.ndarray], instructions: Sequence[str],
-                       states: Sequence[np.ndarray], methods: Sequence[DecodingMethod] | None = None) -> np.ndarray:
-        """The un-normalised (B, chunk_size, action_dim) chunks of one batched call, before axis-angle / gripper
-        mapping; greedy unless methods are given. Sets ``last_traces``."""
-        methods = methods or [Greedy() for _ in images]
-        chunks, self.last_traces, _ = self._predict(images, instructions, states, methods)
-        return chunks
-
-    def predict_chunk(self, image: np.ndarray, instruction: str, state: np.ndarray,
-                      method: DecodingMethod | None = None) -> np.ndarray:
-        """``predict_chunks`` for one frame: the (chunk_size, action_dim) chunk. Sets ``last_trace``."""
-        return self.predict_chunks([image], [instruction], [state], None if method is None else [method])[0]
-
-    def _predict(self, images, instructions, states, methods) -> tuple[np.ndarray, list[StepTrace], list[bool]]:
-        """Chunks, traces and whether each sample's generation failed to decode (zeros were returned)."""
-        inputs = [self.prepare(*observation) for observation in zip(images, instructions, states, strict=True)]
-        generated, traces = MethodBatch(methods).decode(self.batch_generator(inputs), self.attention)
+    def _predict_chunks(self, observations: Sequence[Observation], methods: Sequence[DecodingMethod]
+                        ) -> ChunkPrediction:
+        """The un-normalised (B, chunk_size, action_dim) chunks; a generation that does not decode gives zeros."""
+        generated, traces = MethodBatch(methods).decode(self.token_loop(observations), self.attention)
         self.last_generated_batch = generated
         chunks, failures = [], []
         for ids in generated:
-            before = self.decode_failures
+            before = self._failures_since_loading()
             chunks.append(self.unnormalize(self.decode_actions(ids)))
-            failures.append(self.decode_failures > before)
-        return np.stack(chunks), traces, failures
+            failures.append(self._failures_since_loading() > before)
+        return ChunkPrediction(np.stack(chunks), traces, failures)
 
-    # ------------------------------------------------------------------------------------------- the pieces
-    def prepare(self, image: np.ndarray, instruction: str, state: np.ndarray) -> PreparedInputs:
-        state = np.asarray(state)
-        if state.shape != (self.config.state_dim,) or not np.issubdtype(state.dtype, np.number):
-            raise ValueError(f"the state must be a numeric ({self.config.state_dim},) vector, got {state.dtype} "
-                             f"{state.shape}")
-        if not np.isfinite(state).all():
-            raise ValueError(f"the state must be finite, got {state}")
-        normalized = self.normalizer.normalize(STATE_KEY, torch.from_numpy(state.astype(np.float32))).numpy()
-        prompt = prompt_text(instruction, discretize_state(normalized), self.config.prompt_format)
-        ids, mask = self.text.prompt_ids(prompt, self.config.tokenizer_max_length)
-        pixels = image_pixels(image, self.config.image_size).to(self.device)
-        return PreparedInputs(pixels, normalized, prompt, ids, mask)
+    def _failures_since_loading(self) -> int:
+        return self.fast.counts.failures + self.missing_prefix
 
-    def _prefix_ids(self, inputs: PreparedInputs) -> list[int]:
-        prefix_ids = [i for i, valid in zip(inputs.prompt_ids, inputs.prompt_mask, strict=True) if valid]
-        if self.config.prompt_format == "lerobot":
-            prefix_ids.append(self.text.bos_id)  # LeRobot generates from a BOS placed after the (dropped) padding
-        return prefix_ids
-
-    def batch_generator(self, inputs: Sequence[PreparedInputs]) -> Callable[[BatchChooser], list[list[int]]]:
+    def token_loop(self, observations: Sequence[Observation]) -> Callable[[BatchChooser], list[list[int]]]:
         """``generate(choose)`` for one batched model call: returns each sample's generated PaliGemma ids.
 
         Every sample runs its own format logic (structural prefix, FAST positions) and stops at its own terminator;
         samples that stopped leave ``choose`` (their rows still ride along in the batch, fed their terminator).
         """
+        if not observations:
+            raise ValueError("a token loop needs at least one observation")
+        inputs = [self.prepare(observation) for observation in observations]
         prefixes = [self._prefix_ids(i) for i in inputs]
         terminators = {self.text.end_id, self.text.eos_id}
         action_prefix = self.text.action_prefix_ids
@@ -227,10 +160,26 @@ class Pi0FastPolicy:
 
         return generate
 
-    def generator(self, inputs: PreparedInputs) -> Callable[[Chooser], list[int]]:
-        """``batch_generator`` for one sample, asking ``choose(position, logits (V,), vocab)``."""
-        generate = self.batch_generator([inputs])
-        return lambda choose: generate(one_episode(choose))[0]
+    # ------------------------------------------------------------------------------------------- the pieces
+    def prepare(self, observation: Observation) -> PreparedInputs:
+        """One observation's model inputs (the image, the instruction, the 8-D state in the prompt)."""
+        state = np.asarray(observation.state)
+        if state.shape != (self.config.state_dim,) or not np.issubdtype(state.dtype, np.number):
+            raise ValueError(f"the state must be a numeric ({self.config.state_dim},) vector, got {state.dtype} "
+                             f"{state.shape}")
+        if not np.isfinite(state).all():
+            raise ValueError(f"the state must be finite, got {state}")
+        normalized = self.normalizer.normalize(STATE_KEY, torch.from_numpy(state.astype(np.float32))).numpy()
+        prompt = prompt_text(observation.instruction, discretize_state(normalized), self.config.prompt_format)
+        ids, mask = self.text.prompt_ids(prompt, self.config.tokenizer_max_length)
+        pixels = image_pixels(observation.image, self.config.image_size).to(self.device)
+        return PreparedInputs(pixels, normalized, prompt, ids, mask)
+
+    def _prefix_ids(self, inputs: PreparedInputs) -> list[int]:
+        prefix_ids = [i for i, valid in zip(inputs.prompt_ids, inputs.prompt_mask, strict=True) if valid]
+        if self.config.prompt_format == "lerobot":
+            prefix_ids.append(self.text.bos_id)  # LeRobot generates from a BOS placed after the (dropped) padding
+        return prefix_ids
 
     def fast_ids(self, generated: list[int]) -> list[int] | None:
         """The FAST ids of a generation, extracted as the configured format does; None when it has no action part."""

@@ -59,7 +59,8 @@ class ScriptedExpert:
     def reset(self, episodes: int = 1) -> None:
         """Starts ``episodes`` episodes played side by side: this object is the first, each other has its own."""
         self._others = [ScriptedExpert(self.config) for _ in range(episodes - 1)]
-        self.last_traces = [None] * episodes
+        self.last_traces = [None] * episodes  # it never calls a model ...
+        self.decode_failures = [0] * episodes  # ... so nothing fails to decode
         self.phase = "approach"
         self.attempts = 1
         self._phase_steps = 0

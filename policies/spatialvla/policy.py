@@ -14,8 +14,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from policies.bridge_io import to_env_action
-from policies.chunking import ActionEnsembler
+from policies.chunking import ActionEnsembler, ChunkPolicyBase
 from policies.spatialvla.configuration import SpatialVLAConfig
 from policies.spatialvla.modeling import SpatialVLAModel
 from policies.spatialvla.processing import (
@@ -24,8 +23,8 @@ from policies.spatialvla.processing import (
     SpatialVLAProcessor,
 )
 from simpler_scale.core.attention import AttentionTemperature
-from simpler_scale.core.methods import BatchChooser, Chooser, DecodingMethod, MethodBatch, build_method, one_episode
-from simpler_scale.core.traces import StepTrace
+from simpler_scale.core.methods import BatchChooser, DecodingMethod, MethodBatch
+from simpler_scale.core.policy import ChunkPrediction
 from simpler_scale.core.types import Observation
 
 DEFAULT_CHECKPOINT = "IPEC-COMMUNITY/spatialvla-4b-224-pt"
@@ -35,11 +34,8 @@ PIXEL_DTYPE = torch.bfloat16
 """The dtype the pixel values reach the model in: the original ``predict_action`` casts its inputs to bfloat16."""
 
 
-class SpatialVLAPolicy:
-    """One model call per control step for a batch of episodes (``reset(episodes)``), each with its own ensembler.
-
-    ``act(observation, method)`` is the batch of one; ``act_batch(observations, methods)`` plays B episodes.
-    """
+class SpatialVLAPolicy(ChunkPolicyBase):
+    """One model call per control step for a batch of episodes (``reset(episodes)``), each with its own ensembler."""
 
     name = "spatialvla"
 
@@ -54,19 +50,11 @@ class SpatialVLAPolicy:
         self.checkpoint = checkpoint
         self.pixel_dtype = pixel_dtype
         self.attention = AttentionTemperature(model.vision_attention_modules())
+        self.last_chunks: np.ndarray | None = None  # the latest call's un-normalised (B, 4, 7) chunks, for inspection
         self.reset()
 
-    def reset(self, episodes: int = 1) -> None:
-        """Starts ``episodes`` episodes played side by side (fresh ensemblers, greedy defaults, no traces)."""
-        self.ensemblers = [ActionEnsembler(horizon=ENSEMBLE_HORIZON, temp=ENSEMBLE_TEMP) for _ in range(episodes)]
-        self.greedy = [build_method("greedy") for _ in range(episodes)]
-        self.last_traces: list[StepTrace | None] = [None] * episodes
-        self.last_chunks: np.ndarray | None = None  # the latest call's un-normalised (B, 4, 7) chunks, for recorders
-
-    @property
-    def last_trace(self) -> StepTrace | None:
-        """The first episode's latest decision (the whole story when one episode is played)."""
-        return self.last_traces[0]
+    def new_executor(self) -> ActionEnsembler:
+        return ActionEnsembler(horizon=ENSEMBLE_HORIZON, temp=ENSEMBLE_TEMP)
 
     @property
     def last_chunk(self) -> np.ndarray | None:
@@ -76,8 +64,7 @@ class SpatialVLAPolicy:
         """Every SigLIP self-attention module (ZoeDepth's attention is not part of the vision temperature)."""
         return self.model.vision_attention_modules()
 
-    def batch_token_loop(self, images: Sequence[np.ndarray], instructions: Sequence[str]
-                         ) -> Callable[[BatchChooser], list[list[int]]]:
+    def token_loop(self, observations: Sequence[Observation]) -> Callable[[BatchChooser], list[list[int]]]:
         """The ``generate(choose)`` of one model call on B observations.
 
         The images are encoded inside (SigLIP, ZoeDepth and Ego3D batched), so each sample's vision temperature
@@ -85,14 +72,14 @@ class SpatialVLAPolicy:
         methods' generators live) with its factor's slice, and the chosen ids are fed back through the KV cache.
         Returns the 12 chosen ids of each sample.
         """
-        if len(images) != len(instructions) or not images:
-            raise ValueError(f"one instruction per image: got {len(images)} images, {len(instructions)} instructions")
-        pixels = torch.cat([self.processor.pixel_values(image) for image in images]).to(self.pixel_dtype)
-        prompts = [self.processor.prompt_ids(instruction) for instruction in instructions]
+        if not observations:
+            raise ValueError("a token loop needs at least one observation")
+        pixels = torch.cat([self.processor.pixel_values(o.image) for o in observations]).to(self.pixel_dtype)
+        prompts = [self.processor.prompt_ids(o.instruction) for o in observations]
         intrinsic = self.processor.intrinsic
         positions = self.processor.num_action_tokens
         slice_for = self.processor.action_tokenizer.slice_for
-        batch = len(images)
+        batch = len(observations)
 
         def generate(choose: BatchChooser) -> list[list[int]]:
             ids = []
@@ -106,36 +93,12 @@ class SpatialVLAPolicy:
 
         return generate
 
-    def token_loop(self, image: np.ndarray, instruction: str) -> Callable[[Chooser], list[int]]:
-        """``batch_token_loop`` for one observation, asking ``choose(position, logits (V,), vocab)``."""
-        generate = self.batch_token_loop([image], [instruction])
-        return lambda choose: generate(one_episode(choose))[0]
-
-    def predict_chunks(self, images: Sequence[np.ndarray], instructions: Sequence[str],
-                       methods: Sequence[DecodingMethod]) -> np.ndarray:
-        """The un-normalised (B, 4, 7) chunks of one batched call, before ensembling and the env mapping."""
-        ids, self.last_traces = MethodBatch(methods).decode(self.batch_token_loop(images, instructions),
-                                                            self.attention)
+    def _predict_chunks(self, observations: Sequence[Observation], methods: Sequence[DecodingMethod]
+                        ) -> ChunkPrediction:
+        """The un-normalised (B, 4, 7) chunks; every 12-token generation decodes (the bins cover every id)."""
+        ids, traces = MethodBatch(methods).decode(self.token_loop(observations), self.attention)
         self.last_chunks = np.stack([self.processor.decode_actions(sample)[1] for sample in ids])
-        return self.last_chunks
-
-    def predict_chunk(self, image: np.ndarray, instruction: str) -> np.ndarray:
-        """The greedy, un-normalised (4, 7) chunk for one image, before ensembling and the env mapping."""
-        return self.predict_chunks([image], [instruction], self.greedy[:1])[0]
-
-    def act_batch(self, observations: Sequence[Observation], methods: Sequence[DecodingMethod] | None = None
-                  ) -> np.ndarray:
-        """The (B, 7) env actions of the B episodes started by ``reset(B)``; ``methods`` default to greedy."""
-        if len(observations) != len(self.ensemblers):
-            raise ValueError(f"{len(observations)} observations for {len(self.ensemblers)} episodes; call "
-                             f"reset({len(observations)}) first")
-        chunks = self.predict_chunks([o.image for o in observations], [o.instruction for o in observations],
-                                     methods or self.greedy)
-        return np.stack([to_env_action(ensembler.add(chunk)) for ensembler, chunk in zip(self.ensemblers, chunks,
-                                                                                          strict=True)])
-
-    def act(self, observation: Observation, method: DecodingMethod | None = None) -> np.ndarray:
-        return self.act_batch([observation], None if method is None else [method])[0]
+        return ChunkPrediction(self.last_chunks, traces, [False] * len(ids))
 
 
 def check_compatible(config: SpatialVLAConfig, processor: SpatialVLAProcessor) -> None:

@@ -9,8 +9,8 @@ drift and neighbours' load hit all alike):
 - ``plain``: the floor — the same model calls (image features, prefill, one decode step per token) in a minimal
   loop with the same argmax (``simpler_scale.core.decoding.greedy``) only, plus the same processing and action decoding; no method layer.
 - ``greedy``, ``scale``, ``sampling``, ``topk``, ``topp``, ``two-step``: one model call through the core's method
-  layer (``policy.act`` for SpatialVLA, whose every control step is a call; ``predict_chunk`` for π0-FAST, whose
-  call serves ``execute_steps`` control steps), with the configs' paper settings.
+  layer (``policy.act`` for SpatialVLA, whose every control step is a call; ``predict_chunks`` of one observation
+  for π0-FAST, whose call serves ``execute_steps`` control steps), with the configs' paper settings.
 - ``best-of-N`` for N in ``--best-of`` (default 1, 2, 4, 8, 16): N sampled chunks of the same observation in one
   batched call (the ``sampling`` method, each sample with its own seed) — what verifier-based test-time scaling
   pays before its verifier.
@@ -87,21 +87,24 @@ class ChooseTimer:
         return result
 
 
-class SpatialVLABench:
-    """One call = one control step: ``act`` (processing, the call, action decoding, ensembling, env mapping)."""
+class PolicyBench:
+    """The variants' calls on one policy, its token loop's ``choose`` timed by ``timer``."""
 
     def __init__(self, policy, timer: ChooseTimer):
         self.policy = policy
-        token_loop = policy.batch_token_loop
-        policy.batch_token_loop = lambda images, instructions: timer.wrap(token_loop(images, instructions))
+        token_loop = policy.token_loop
+        policy.token_loop = lambda observations: timer.wrap(token_loop(observations))
         self.generated = 0
+
+    def sample_chunks(self, observation: Observation, methods: list[DecodingMethod]) -> None:
+        self.policy.predict_chunks([observation] * len(methods), methods)
+
+
+class SpatialVLABench(PolicyBench):
+    """One call = one control step: ``act`` (processing, the call, action decoding, ensembling, env mapping)."""
 
     def call(self, observation: Observation, method: DecodingMethod) -> None:
         self.policy.act(observation, method)
-
-    def sample_chunks(self, observation: Observation, methods: list[DecodingMethod]) -> None:
-        count = len(methods)
-        self.policy.predict_chunks([observation.image] * count, [observation.instruction] * count, methods)
 
     @torch.inference_mode()
     def plain(self, observation: Observation) -> None:
@@ -112,31 +115,22 @@ class SpatialVLABench:
         ids = [int(greedy(logits)[0])]
         while len(ids) < processor.num_action_tokens:
             ids.append(int(greedy(model.decode_step(ids[-1:], state))[0]))
-        to_env_action(policy.ensemblers[0].add(processor.decode_actions(ids)[1]))
+        ensembler = policy.executors[0]
+        ensembler.add(processor.decode_actions(ids)[1])
+        to_env_action(ensembler.next_action())
         self.generated = len(ids)
 
 
-class Pi0FastBench:
-    """One call = ``predict_chunk`` (processing, the call, FAST decoding, un-normalisation)."""
-
-    def __init__(self, policy, timer: ChooseTimer):
-        self.policy = policy
-        generator = policy.batch_generator
-        policy.batch_generator = lambda inputs: timer.wrap(generator(inputs))
-        self.generated = 0
+class Pi0FastBench(PolicyBench):
+    """One call = ``predict_chunks`` of one observation (processing, the call, FAST decoding, un-normalisation)."""
 
     def call(self, observation: Observation, method: DecodingMethod) -> None:
-        self.policy.predict_chunk(observation.image, observation.instruction, observation.state, method)
-
-    def sample_chunks(self, observation: Observation, methods: list[DecodingMethod]) -> None:
-        count = len(methods)
-        self.policy.predict_chunks([observation.image] * count, [observation.instruction] * count,
-                                   [observation.state] * count, methods)
+        self.policy.predict_chunks([observation], [method])
 
     @torch.no_grad()
     def plain(self, observation: Observation) -> None:
         policy, model = self.policy, self.policy.model
-        inputs = policy.prepare(observation.image, observation.instruction, observation.state)
+        inputs = policy.prepare(observation)
         prefix = [i for i, valid in zip(inputs.prompt_ids, inputs.prompt_mask, strict=True) if valid]
         if policy.config.prompt_format == "lerobot":
             prefix.append(policy.text.bos_id)

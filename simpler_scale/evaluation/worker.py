@@ -186,7 +186,7 @@ class EpisodeWorker:
                                                   record_.info)
                 observations = next_observations
             sim_seconds = env.sim_seconds()
-            failures = getattr(policy, "episode_decode_failures", [0] * len(specs))
+            failures = policy.decode_failures
             rows = [e.row(identity, sim_seconds[b], failures[b]) for b, e in enumerate(episodes)]
             for episode, row in zip(episodes, rows, strict=True):
                 if episode.recorder is not None:

@@ -32,6 +32,7 @@ from policies.pi0fast.modeling import WeightLoadError
 from policies.spatialvla.configuration import SpatialVLAConfigError
 from policies.spatialvla.modeling import CheckpointMismatchError
 from policies.spatialvla.processing import SpatialVLAProcessorError
+from simpler_scale.core.types import Observation
 from tests.conftest import shared_path
 
 SPATIALVLA, PI0FAST = "spatialvla-tiny-a", "pi0fast-tiny-a/model"
@@ -226,10 +227,10 @@ def test_a_tokenizer_companion_repository_contributes_its_tokenizer_files_only(h
 
 
 # ---- π0-FAST as LeRobot publishes it -------------------------------------------------------------------------
-def observation_inputs():
+def an_observation() -> Observation:
     rng = np.random.default_rng(0)
-    return (rng.integers(0, 256, (480, 640, 3), dtype=np.uint8), "put the spoon on the towel",
-            np.array([0.3, 0.01, 0.12, 0.0, 0.05, -0.1, 0.0, 1.0]))
+    return Observation(rng.integers(0, 256, (480, 640, 3), dtype=np.uint8), "put the spoon on the towel",
+                       np.zeros(7), 1.0, np.array([0.3, 0.01, 0.12, 0.0, 0.05, -0.1, 0.0, 1.0]))
 
 
 def test_a_pi0fast_base_preprocessor_without_features_or_statistics_passes_values_through(tmp_path, caplog):
@@ -251,7 +252,7 @@ def test_a_pi0fast_base_preprocessor_without_features_or_statistics_passes_value
     values = torch.tensor([[0.5, -2.0, 3.0, 0.0, 1.0, -1.0, 0.25]])
     assert torch.equal(policy.normalizer.unnormalize("action", values), values)
     assert torch.equal(policy.normalizer.normalize("observation.state", values), values)
-    assert np.isfinite(policy.predict_chunk(*observation_inputs())).all()
+    assert np.isfinite(policy.predict_chunks([an_observation()]).chunks).all()
 
 
 def test_lerobot_weight_names_without_the_model_root_load_the_same_tensors(tmp_path):
@@ -278,4 +279,4 @@ def test_bfloat16_keeps_lerobots_float32_modules(tmp_path):
     assert all(dtypes[n] == torch.float32 for n in dtypes if "vision_tower" in n or "multi_modal_projector" in n)
     assert dtypes["model.language_model.layers.0.self_attn.q_proj.weight"] == torch.bfloat16
     assert dtypes["model.language_model.layers.0.input_layernorm.weight"] == torch.float32
-    assert np.isfinite(policy.predict_chunk(*observation_inputs())).all()
+    assert np.isfinite(policy.predict_chunks([an_observation()]).chunks).all()

@@ -19,7 +19,7 @@ from PIL import Image
 from policies.pi0fast import load as load_pi0fast
 from policies.spatialvla import load as load_spatialvla
 from simpler_scale.core.attention import AttentionTemperature
-from simpler_scale.core.methods import build_method
+from simpler_scale.core.methods import build_method, one_episode
 from simpler_scale.core.types import Observation
 from tests.conftest import shared_path
 
@@ -59,6 +59,10 @@ def assert_samples_match(batched_ids, batched_rows, singles):
         assert (got - expected).abs().max() <= RELATIVE_TOLERANCE * scale, f"sample {b}"
 
 
+def observed(image: np.ndarray, instruction: str, state: np.ndarray | None = None) -> Observation:
+    return Observation(image, instruction, np.zeros(7), 1.0, np.zeros(8) if state is None else state)
+
+
 def images(first: np.ndarray) -> list[np.ndarray]:
     rng = np.random.default_rng(3)
     return [first, rng.integers(0, 256, first.shape, dtype=np.uint8), np.ascontiguousarray(first[::-1])]
@@ -71,15 +75,16 @@ def test_spatialvla_batched_logits_equal_unbatched(name):
     frames = images(np.asarray(Image.open(folder / "input_image.png").convert("RGB")))
     instructions = ["put carrot on plate", "put the spoon on the towel", "stack the green block on the yellow block"]
     assert len({len(policy.processor.prompt_ids(t).reshape(-1)) for t in instructions}) == 3
+    observations = [observed(*sample) for sample in zip(frames, instructions, strict=True)]
     attention = AttentionTemperature(policy.vision_attention_modules())
     choose, rows = recorder(3)
     with attention.applied(GAMMAS):
-        ids = policy.batch_token_loop(frames, instructions)(choose)
+        ids = policy.token_loop(observations)(choose)
     singles = []
-    for frame, instruction, gamma in zip(frames, instructions, GAMMAS, strict=True):
+    for observation, gamma in zip(observations, GAMMAS, strict=True):
         single, single_rows = single_recorder()
         with attention.applied(gamma):
-            singles.append((policy.token_loop(frame, instruction)(single), single_rows))
+            singles.append((policy.token_loop([observation])(one_episode(single))[0], single_rows))
     assert_samples_match(ids, rows, singles)
 
 
@@ -91,17 +96,17 @@ def test_pi0fast_batched_logits_equal_unbatched():
     instructions = [reference[0]["task"], reference[1]["task"], "open the drawer"]
     states = [np.array(reference[0]["state_raw"], np.float32), np.array(reference[1]["state_raw"], np.float32),
               np.array(reference[0]["state_raw"], np.float32) * 0.5]
-    inputs = [policy.prepare(*sample) for sample in zip(frames, instructions, states, strict=True)]
-    assert len({sum(i.prompt_mask) for i in inputs}) > 1  # prompts of different lengths
+    observations = [observed(*sample) for sample in zip(frames, instructions, states, strict=True)]
+    assert len({sum(policy.prepare(o).prompt_mask) for o in observations}) > 1  # prompts of different lengths
     attention = AttentionTemperature(policy.vision_attention_modules())
     choose, rows = recorder(3)
     with attention.applied(GAMMAS):
-        ids = policy.batch_generator(inputs)(choose)
+        ids = policy.token_loop(observations)(choose)
     singles = []
-    for prepared, gamma in zip(inputs, GAMMAS, strict=True):
+    for observation, gamma in zip(observations, GAMMAS, strict=True):
         single, single_rows = single_recorder()
         with attention.applied(gamma):
-            singles.append((policy.generator(prepared)(single), single_rows))
+            singles.append((policy.token_loop([observation])(one_episode(single))[0], single_rows))
     assert_samples_match(ids, rows, singles)
 
 

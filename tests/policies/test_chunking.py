@@ -1,9 +1,14 @@
-"""ActionEnsembler against a hand-computed example."""
+"""Chunk-to-step execution: the ensembler against a hand-computed example, the queue, and the act_batch written
+once on them (a counting stand-in backbone, no model)."""
 
 import numpy as np
 import pytest
 
-from policies.chunking import ActionEnsembler
+from policies.chunking import ActionEnsembler, ActionQueue, ChunkPolicyBase
+from simpler_scale.core.methods import Greedy
+from simpler_scale.core.policy import ChunkPolicy, ChunkPrediction
+from simpler_scale.core.traces import StepTrace
+from simpler_scale.core.types import Observation
 
 
 def chunk(k: int) -> np.ndarray:
@@ -42,3 +47,89 @@ def test_bad_chunks_raise():
     ensembler.add(np.zeros((4, 7)))
     with pytest.raises(ValueError, match="width"):
         ensembler.add(np.zeros((4, 6)))
+
+
+def test_the_ensembler_serves_the_action_of_the_chunk_added_this_step():
+    ensembler = ActionEnsembler(horizon=4)
+    assert ensembler.needs_chunk()
+    with pytest.raises(RuntimeError, match="add"):
+        ensembler.next_action()
+    action = ensembler.add(chunk(1))
+    assert ensembler.next_action() is action and ensembler.needs_chunk()
+    with pytest.raises(RuntimeError, match="add"):
+        ensembler.next_action()
+
+
+def test_the_queue_serves_a_chunks_first_steps_then_asks_again():
+    queue = ActionQueue(steps=3)
+    assert queue.needs_chunk()
+    queue.add(chunk(1))
+    served = []
+    while not queue.needs_chunk():
+        served.append(queue.next_action()[0])
+    assert served == [10.0, 11.0, 12.0]
+    with pytest.raises(RuntimeError, match="used up"):
+        queue.next_action()
+    with pytest.raises(ValueError, match="chunk"):
+        queue.add(np.zeros((2, 7)))
+    with pytest.raises(ValueError, match="steps"):
+        ActionQueue(steps=0)
+
+
+class Counting(ChunkPolicyBase):
+    """A backbone whose chunk k of an episode predicts 10k + i (a 7-D Bridge action, gripper open), executed two steps
+    at a time; episode 1's generations never decode."""
+
+    name, checkpoint = "counting", "none"
+
+    def __init__(self):
+        self.calls: list[list[str]] = []
+        self.reset()
+
+    def new_executor(self) -> ActionQueue:
+        return ActionQueue(steps=2)
+
+    def _predict_chunks(self, observations, methods) -> ChunkPrediction:
+        self.calls.append([o.instruction for o in observations])
+        chunks = np.zeros((len(observations), 4, 7))
+        chunks[..., 6] = 1.0
+        chunks[..., 0] = 10 * len(self.calls) + np.arange(4)
+        traces = [StepTrace(gamma=1.0) for _ in observations]
+        return ChunkPrediction(chunks, traces, [o.instruction == "1" for o in observations])
+
+    def token_loop(self, observations):  # the protocol's; this stand-in has no tokens
+        raise NotImplementedError
+
+    def vision_attention_modules(self) -> list:
+        return []
+
+
+def frames(*episodes: int) -> list[Observation]:
+    return [Observation(np.zeros((4, 4, 3), np.uint8), str(e), np.zeros(7), 1.0, np.zeros(8)) for e in episodes]
+
+
+def test_act_batch_calls_the_model_only_for_the_episodes_whose_executor_needs_a_chunk():
+    policy = Counting()
+    assert isinstance(policy, ChunkPolicy)
+    policy.reset(2)
+    first = policy.act_batch(frames(0, 1))
+    assert policy.calls == [["0", "1"]] and all(t is not None for t in policy.last_traces)
+    assert first[:, 0].tolist() == [10.0, 10.0] and first[:, 6].tolist() == [1.0, 1.0]
+    assert policy.act_batch(frames(0, 1))[:, 0].tolist() == [11.0, 11.0]
+    assert policy.calls == [["0", "1"]] and policy.last_traces == [None, None]
+    policy.executors[0].add(np.zeros((4, 7)))  # episode 0 is two steps ahead: only episode 1 calls
+    policy.act_batch(frames(0, 1))
+    assert policy.calls[-1] == ["1"] and policy.last_traces[0] is None and policy.last_traces[1] is not None
+    assert policy.decode_failures == [0, 2]
+    policy.reset(3)
+    assert policy.decode_failures == [0, 0, 0] and policy.last_traces == [None] * 3
+
+
+def test_bad_batches_are_clear_errors():
+    policy = Counting()
+    with pytest.raises(ValueError, match=r"2 observations for 1 episodes; call reset\(2\) first"):
+        policy.act_batch(frames(0, 1))
+    with pytest.raises(ValueError, match="one decoding method per observation: got 2 for 1"):
+        policy.act_batch(frames(0), [Greedy(), Greedy()])
+    with pytest.raises(ValueError, match="at least one observation"):
+        policy.predict_chunks([])

@@ -15,6 +15,8 @@ from safetensors.torch import load_file, save_file
 from policies.pi0fast import load
 from policies.pi0fast.modeling import WeightLoadError
 from policies.pi0fast.policy import Pi0FastPolicy
+from simpler_scale.core.methods import one_episode
+from simpler_scale.core.types import Observation
 from tests.conftest import shared_path
 
 pytestmark = pytest.mark.slow
@@ -46,7 +48,7 @@ def case(request, folder, reference, arrays):
     inputs = reference["inputs"][k]
     image = np.array(Image.open(folder / inputs["image_png"]).convert("RGB"))
     np.testing.assert_array_equal(image, arrays[f"input{k}_image"])
-    return k, inputs, image, np.array(inputs["state_raw"], dtype=np.float32)
+    return k, inputs, Observation(image, inputs["task"], np.zeros(7), 1.0, np.array(inputs["state_raw"], np.float32))
 
 
 def test_config_is_honoured(policy, reference):
@@ -70,8 +72,8 @@ def test_config_is_honoured(policy, reference):
 
 
 def test_inputs_match(policy, case, arrays):
-    k, inputs, image, state = case
-    prepared = policy.prepare(image, inputs["task"], state)
+    k, inputs, observation = case
+    prepared = policy.prepare(observation)
     np.testing.assert_allclose(prepared.state_normalized, inputs["state_normalized"], rtol=0, atol=1e-6)
     assert prepared.prompt == inputs["prompt_text"]
     assert prepared.prompt_ids == inputs["prompt_ids_padded"]
@@ -80,22 +82,22 @@ def test_inputs_match(policy, case, arrays):
 
 
 def test_greedy_ids_with_kv_cache(policy, case):
-    _, inputs, image, state = case
-    policy.predict_chunk(image, inputs["task"], state)
+    _, inputs, observation = case
+    policy.predict_chunks([observation])
     assert policy.last_generated == inputs["generated_pg_ids"] == inputs["generated_pg_ids_no_kv_cache"]
     assert [t.position for t in policy.last_trace.tokens] == list(range(len(inputs["generated_pg_ids"])))
 
 
 def test_logits_teacher_forced(policy, case, arrays):
     """Each step's full-vocabulary logits, with the reference's tokens fed back (so a near-tie cannot diverge)."""
-    k, inputs, image, state = case
+    k, inputs, observation = case
     rows = []
 
     def choose(position, logits, vocab):
         rows.append(logits.double().numpy())
         return inputs["generated_pg_ids"][len(rows) - 1]
 
-    policy.generator(policy.prepare(image, inputs["task"], state))(choose)
+    policy.token_loop([observation])(one_episode(choose))
     logits = np.stack(rows)
     np.testing.assert_allclose(logits[:, 256000:257152], arrays[f"input{k}_logits_256000_257152"], rtol=0, atol=1e-5)
     np.testing.assert_allclose(logits[:, :512], arrays[f"input{k}_logits_0_512"], rtol=0, atol=1e-5)
@@ -105,8 +107,8 @@ def test_logits_teacher_forced(policy, case, arrays):
 
 
 def test_actions_before_and_after_unnormalisation(policy, case):
-    _, inputs, image, state = case
-    chunk = policy.predict_chunk(image, inputs["task"], state)
+    _, inputs, observation = case
+    chunk = policy.predict_chunks([observation]).chunks[0]
     np.testing.assert_allclose(policy.decode_actions(policy.last_generated), inputs["actions_normalized"], rtol=0,
                                atol=1e-6)
     np.testing.assert_allclose(chunk, inputs["actions_unnormalized"], rtol=0, atol=1e-6)
@@ -130,7 +132,7 @@ def test_detokenize_vectors_with_the_prefix_check_on(policy, reference, caplog):
 
 def test_plain_paligemma_layout_loads_through_the_key_map(tmp_path, folder, policy, reference, case):
     """The same weights under transformers-4.x PaliGemma names, without the (tied) LM head, with a HF config."""
-    _, inputs, image, state = case
+    _, inputs, observation = case
     renamed = {}
     for key, tensor in load_file(folder / "model.safetensors").items():
         key = key.removeprefix("model.paligemma_with_expert.paligemma.")
@@ -150,7 +152,7 @@ def test_plain_paligemma_layout_loads_through_the_key_map(tmp_path, folder, poli
     ported = load(str(plain), prompt_format="lerobot", relaxed_decoding=True, chunk_size=5, max_decoding_steps=12,
                   state_dim=8)
     assert ported.config.layout == "paligemma"
-    np.testing.assert_allclose(ported.predict_chunk(image, inputs["task"], state), inputs["actions_unnormalized"],
+    np.testing.assert_allclose(ported.predict_chunks([observation]).chunks[0], inputs["actions_unnormalized"],
                                rtol=0, atol=1e-6)
     assert ported.last_generated == inputs["generated_pg_ids"]
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import numpy as np
 import pytest
 import torch
@@ -11,8 +13,8 @@ import policies
 from policies.checkpoints import CheckpointNotFoundError
 from policies.pi0fast import load
 from policies.pi0fast.policy import Pi0FastPolicy
-from simpler_scale.core.methods import build_method
-from simpler_scale.core.policy import Policy
+from simpler_scale.core.methods import build_method, one_episode
+from simpler_scale.core.policy import ChunkPolicy
 from simpler_scale.core.types import Observation
 
 
@@ -30,7 +32,7 @@ def observation() -> Observation:
 
 
 def test_tiny_builds_without_files_and_is_a_policy(policy):
-    assert isinstance(policy, Policy)
+    assert isinstance(policy, ChunkPolicy)
     assert (policy.name, policy.checkpoint) == ("pi0fast", "tiny")
     modules = policy.vision_attention_modules()
     assert len(modules) == policy.model.paligemma.config.vision_config.num_hidden_layers
@@ -58,9 +60,9 @@ def test_act_returns_a_bridge_action_and_requeries_every_four_steps(policy, obse
 
 
 def test_predict_chunk_is_deterministic_greedy_and_unnormalised(policy, observation):
-    first = policy.predict_chunk(observation.image, observation.instruction, observation.state)
+    first = policy.predict_chunks([observation]).chunks[0]
     ids = policy.last_generated
-    again = policy.predict_chunk(observation.image, observation.instruction, observation.state)
+    again = policy.predict_chunks([observation]).chunks[0]
     assert first.shape == (5, 7)
     np.testing.assert_array_equal(first, again)
     assert policy.last_generated == ids
@@ -74,7 +76,7 @@ def test_scale_samples_only_the_first_five_fast_positions(policy, observation):
     method = build_method("scale", sampled_positions=5, T0=0.3, alpha=0.66)
     policy.reset()
     for _ in range(3):
-        policy.predict_chunk(observation.image, observation.instruction, observation.state, method)
+        policy.predict_chunks([observation], [method])
         tokens = policy.last_trace.tokens
         assert len(tokens) > 5 and [t.position for t in tokens] == list(range(len(tokens)))
         assert all(t.tau is not None and t.active and policy.fast_slice.contains(t.token_id) for t in tokens[:5])
@@ -97,7 +99,7 @@ def test_vision_temperature_applies_inside_generate(policy, observation):
 
     handle = module.register_forward_hook(query_scaling, with_kwargs=True)
     try:
-        policy.predict_chunk(observation.image, observation.instruction, observation.state, method)
+        policy.predict_chunks([observation], [method])
     finally:
         handle.remove()
     assert seen == [pytest.approx(1 / 2.0)] and not module.q_proj._forward_hooks
@@ -129,7 +131,7 @@ def test_structural_tokens_are_greedy_and_untraced(policy, observation, monkeypa
         seen.append((position, vocab_slice))
         return int(logits.argmax())
 
-    generated = policy.generator(policy.prepare(observation.image, observation.instruction, observation.state))(choose)
+    generated = policy.token_loop([observation])(one_episode(choose))[0]
     assert generated == tops
     assert seen == [(0, None), (0, None), (0, None), (0, policy.fast_slice), (1, policy.fast_slice), (2, None)]
     assert policy.fast_ids(generated) == [policy.config.vocab_size - 1 - policy.config.fast_skip_tokens - t
@@ -138,24 +140,35 @@ def test_structural_tokens_are_greedy_and_untraced(policy, observation, monkeypa
 
 def test_openpi_format_without_an_action_prefix_decodes_to_zeros_and_counts(observation):
     openpi = load("tiny", prompt_format="openpi")
-    prepared = openpi.prepare(observation.image, "Put_The Spoon", observation.state)
+    prepared = openpi.prepare(replace(observation, instruction="Put_The Spoon"))
     assert prepared.prompt.startswith("Task: put the spoon, State: ")
     normalized = openpi.decode_actions([openpi.fast_slice.start, openpi.text.end_id])
     np.testing.assert_array_equal(normalized, np.zeros((5, 7)))
     assert openpi.missing_prefix == 1
 
 
+def test_decode_failures_are_counted_per_episode_since_reset(observation):
+    """The untrained tiny model writes no "Action:" part, which the openpi format requires: every call fails."""
+    openpi = load("tiny", prompt_format="openpi")
+    openpi.reset(2)
+    for _ in range(5):  # calls at steps 0 and 4
+        openpi.act_batch([observation, replace(observation, instruction="wipe")])
+    assert openpi.decode_failures == [2, 2]
+    openpi.reset()
+    assert openpi.decode_failures == [0]
+
+
 def test_bad_inputs_are_clear_errors(policy, observation):
     with pytest.raises(ValueError, match="uint8 RGB"):
-        policy.predict_chunk(observation.image.astype(np.float32), observation.instruction, observation.state)
+        policy.predict_chunks([replace(observation, image=observation.image.astype(np.float32))])
     with pytest.raises(ValueError, match="uint8 RGB"):
-        policy.predict_chunk(observation.image[..., :2], observation.instruction, observation.state)
+        policy.predict_chunks([replace(observation, image=observation.image[..., :2])])
     with pytest.raises(ValueError, match=r"\(8,\) vector"):
-        policy.predict_chunk(observation.image, observation.instruction, observation.state[:7])
+        policy.predict_chunks([replace(observation, state=observation.state[:7])])
     with pytest.raises(ValueError, match="finite"):
-        policy.predict_chunk(observation.image, observation.instruction, np.full(8, np.nan))
+        policy.predict_chunks([replace(observation, state=np.full(8, np.nan))])
     with pytest.raises(ValueError, match="instruction must be a string"):
-        policy.predict_chunk(observation.image, None, observation.state)
+        policy.predict_chunks([replace(observation, instruction=None)])
     with pytest.raises(ValueError, match="no default checkpoint"):
         load()
     with pytest.raises(CheckpointNotFoundError):

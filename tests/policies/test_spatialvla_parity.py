@@ -18,6 +18,7 @@ from PIL import Image
 from policies.chunking import ActionEnsembler
 from policies.spatialvla import SpatialVLAPolicy, load
 from simpler_scale.core.attention import AttentionTemperature
+from simpler_scale.core.methods import one_episode
 from simpler_scale.core.types import Observation
 from tests.conftest import shared_path
 
@@ -63,8 +64,9 @@ def run_recorded(policy: SpatialVLAPolicy, image: np.ndarray, instruction: str, 
         rows.append(logits.clone())
         return int(logits.argmax())
 
+    observation = Observation(image, instruction, np.zeros(7), 1.0, np.zeros(8))
     with AttentionTemperature(policy.vision_attention_modules()).applied(gamma):
-        ids = policy.token_loop(image, instruction)(choose)
+        ids = policy.token_loop([observation])(one_episode(choose))[0]
     return ids, torch.stack(rows).numpy()
 
 
@@ -110,7 +112,8 @@ def test_greedy_ids_logits_and_actions_match(fixture, greedy_runs, index):
 
 
 def test_predict_chunk_is_the_reference_chunk(fixture):
-    chunk = fixture.policy.predict_chunk(fixture.image, INSTRUCTIONS[1])
+    observation = Observation(fixture.image, INSTRUCTIONS[1], np.zeros(7), 1.0, np.zeros(8))
+    chunk = fixture.policy.predict_chunks([observation]).chunks[0]
     assert chunk.shape == (4, 7)
     assert np.array_equal(chunk, fixture.arrays["in1_actions_unnormalized"])
 

@@ -17,8 +17,8 @@ from policies.spatialvla.modeling import SOFTCAPPED_ATTENTION, CheckpointMismatc
 from policies.spatialvla.processing import FACTORS, ROTATION_AXES, TRANSLATION_AXES, gaussian_bin_edges
 from policies.spatialvla.tiny import tiny_config_dict, tiny_tokenizer
 from simpler_scale.core.attention import AttentionTemperature
-from simpler_scale.core.methods import build_method
-from simpler_scale.core.policy import Policy
+from simpler_scale.core.methods import build_method, one_episode
+from simpler_scale.core.policy import ChunkPolicy
 from simpler_scale.core.types import Observation
 from tests.conftest import shared_path
 
@@ -39,6 +39,11 @@ def observation(image: np.ndarray) -> Observation:
     return Observation(image, INSTRUCTION, np.zeros(7), 1.0, np.zeros(8))
 
 
+def chunk(policy, image: np.ndarray) -> np.ndarray:
+    """The greedy un-normalised (4, 7) chunk of one image."""
+    return policy.predict_chunks([observation(image)]).chunks[0]
+
+
 def recorded(policy, image, gamma=1.0):
     """(position, vocab slice, logits) of every generated position under greedy choices."""
     calls = []
@@ -48,18 +53,25 @@ def recorded(policy, image, gamma=1.0):
         return int(logits.argmax())
 
     with AttentionTemperature(policy.vision_attention_modules()).applied(gamma):
-        policy.token_loop(image, INSTRUCTION)(choose)
+        policy.token_loop([observation(image)])(one_episode(choose))
     return calls
 
 
 def test_tiny_builds_offline_and_acts(policy, image):
-    assert isinstance(policy, Policy)
+    assert isinstance(policy, ChunkPolicy)
     assert (policy.name, policy.checkpoint) == ("spatialvla", "tiny")
     policy.reset()
     action = policy.act(observation(image))
     assert action.shape == (7,) and np.isfinite(action).all()
     assert action[6] in (-1.0, 1.0)
     assert policy.last_chunk.shape == (4, 7) and len(policy.last_trace.tokens) == 12
+
+
+def test_every_generation_decodes(policy, image):
+    policy.reset(2)
+    for _ in range(2):
+        policy.act_batch([observation(image), observation(np.roll(image, 40, axis=1))])
+    assert policy.decode_failures == [0, 0]
 
 
 def test_one_model_call_per_control_step(policy, image, monkeypatch):
@@ -84,9 +96,9 @@ def test_tiny_is_deterministic_and_greedy_repeats(policy, image):
     again = load("tiny")
     for (name, ours), theirs in zip(policy.model.state_dict().items(), again.model.state_dict().values(), strict=True):
         assert torch.equal(ours, theirs), name
-    chunk = policy.predict_chunk(image, INSTRUCTION)
-    assert np.array_equal(chunk, policy.predict_chunk(image, INSTRUCTION))
-    assert np.array_equal(chunk, again.predict_chunk(image, INSTRUCTION))
+    first = chunk(policy, image)
+    assert np.array_equal(first, chunk(policy, image))
+    assert np.array_equal(first, chunk(again, image))
 
 
 def test_each_position_offers_its_factor_slice(policy, image):
@@ -154,7 +166,7 @@ def test_method_gamma_reaches_the_vision_tower(policy, image):
             logits_seen.append(logits.clone())
             return choose(position, logits, vocab)
 
-        return policy.token_loop(image, INSTRUCTION)(recording)
+        return policy.token_loop([observation(image)])(one_episode(recording))[0]
 
     _, trace = method.decode(generate, policy.attention)
     assert trace.gamma == 2.0
@@ -189,7 +201,7 @@ def test_tiny_bins_follow_the_checkpoints_gaussian_construction():
                                  np.zeros((480, 640), np.uint8)])
 def test_wrong_image_is_rejected(policy, bad):
     with pytest.raises(ValueError, match=r"\(480, 640, 3\) uint8"):
-        policy.predict_chunk(bad, INSTRUCTION)
+        chunk(policy, bad)
 
 
 def test_unknown_unnorm_key_lists_the_available_ones():
@@ -246,8 +258,8 @@ def test_zoe_checkpoint_in_bfloat16(image):
     """The real checkpoints' dtype and path (ZoeDepth on): loads, runs and keeps every tensor in bf16."""
     policy = load(shared_path("fixtures", "spatialvla-tiny-zoe"), dtype=torch.bfloat16)
     assert {p.dtype for p in policy.model.parameters()} == {torch.bfloat16}
-    chunk = policy.predict_chunk(image, INSTRUCTION)
-    assert chunk.shape == (4, 7) and np.isfinite(chunk).all()
+    predicted = chunk(policy, image)
+    assert predicted.shape == (4, 7) and np.isfinite(predicted).all()
 
 
 def test_sharded_checkpoint_loads_like_the_single_file(tmp_path):
@@ -281,7 +293,8 @@ def test_in_place_softcapped_attention_is_bit_identical_to_eager(image):
             rows.append(logits.clone())
             return logits.argmax(-1).tolist()
 
-        policy.batch_token_loop(images, instructions)(choose)
+        policy.token_loop([Observation(*sample, np.zeros(7), 1.0, np.zeros(8))
+                           for sample in zip(images, instructions, strict=True)])(choose)
         return torch.stack(rows)
 
     ours = logits_rows()
