@@ -1,5 +1,8 @@
 """Policy adapters, one folder per backbone. Each module offers ``load(checkpoint, device="cpu", dtype=None)``.
 
+Every adapter is a ``simpler_scale.core.policy.Policy``; the model-backed ones are ``ChunkPolicy``s built on
+``policies.chunking.ChunkPolicyBase`` (chunk-to-step execution and ``act_batch`` written once).
+
 Modules are imported on demand so that choosing one backbone never imports another's dependencies.
 """
 

@@ -10,8 +10,8 @@ SCALE's ``sampled_positions=5`` samples the five lowest-frequency tokens. Genera
 ``max_decoding_steps``.
 
 The decoded chunk (``chunk_size`` steps) is un-normalised with the checkpoint's statistics; the first
-``execute_steps`` (4) are executed open-loop before the model is asked again, as the community SIMPLER wrappers do,
-and each goes through ``policies.bridge_io.to_env_action``.
+``execute_steps`` (4) are executed open-loop before the model is asked again, as the community SIMPLER wrappers do
+(``policies.chunking.ActionQueue``), and each goes through ``policies.bridge_io.to_env_action``.
 """
 
 from __future__ import annotations

@@ -2,8 +2,8 @@
 
 Per control step (SimplerEnv's ``SpatialVLAInference.step`` for widowx_bridge): resize to 224 (area), prompt
 ``<image>×256 <bos> instruction \\n``, 12 action tokens [translation, rotation, gripper] × 4 chosen by the decoding
-method, decoded to a (4, 7) un-normalised chunk, ensembled over the last 4 chunks (temp −0.8), then mapped to the
-env's [xyz, axis-angle, ±1 gripper].
+method, decoded to a (4, 7) un-normalised chunk, ensembled over the last 4 chunks (temp −0.8,
+``policies.chunking.ActionEnsembler``), then mapped to the env's [xyz, axis-angle, ±1 gripper].
 """
 
 from __future__ import annotations
