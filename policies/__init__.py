@@ -1,8 +1,10 @@
 """Policy adapters, one folder per backbone. Each module offers ``load(checkpoint, device="cpu", dtype=None)``.
 
-Modules are imported on demand so that choosing one backbone never imports another's dependencies. Shared by the
-adapters: ``checkpoints`` (finding and checking one), ``chunking`` (action chunks to env steps), ``batching``,
-``bridge_io``, ``random_weights``. Of the project they import ``simpler_scale.core`` only (never ``envs``).
+Every adapter is a ``simpler_scale.core.policy.Policy``; the model-backed ones are ``ChunkPolicy``s built on
+``policies.chunking.ChunkPolicyBase`` (chunk-to-step execution and ``act_batch`` written once). Modules are imported
+on demand so that choosing one backbone never imports another's dependencies. Shared by the adapters:
+``checkpoints`` (finding and checking one), ``chunking``, ``batching``, ``bridge_io``, ``random_weights``. Of the
+project they import ``simpler_scale.core`` only (never ``envs``).
 """
 
 from __future__ import annotations
