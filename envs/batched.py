@@ -18,6 +18,7 @@ import traceback
 from collections.abc import Sequence
 
 import numpy as np
+import torch
 
 from envs.bridge import BridgeEnv, StepInfo, make_env
 from envs.frames import axis_angle_to_controller_euler
@@ -196,7 +197,6 @@ class ManiSkillBatchedEnv:
         return self._size
 
     def reset(self, episodes: Sequence[tuple[int, int]]) -> list[Observation]:
-        import torch
 
         _check_count(len(episodes), self.size)
         padded = [*episodes, *[episodes[0]] * (self.size - len(episodes))]
@@ -223,7 +223,6 @@ class ManiSkillBatchedEnv:
         return env._observation(raw, index)
 
     def step(self, actions: np.ndarray) -> tuple[list[Observation], list[StepInfo]]:
-        import torch
 
         env = self.env
         if env.steps_taken >= self.task.max_steps:

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from envs.assets import AssetDir, identify, missing_files, resolve_asset_dir
 from envs.frames import axis_angle_to_controller_euler, bridge_state, gripper_opening, pose_in_frame
@@ -84,7 +85,6 @@ class BridgeEnv:
                              f"{self.task.name!r}, got {episode_id!r}")
         if not isinstance(seed, int | np.integer) or seed < 0:
             raise ValueError(f"seed must be a non-negative int, got {seed!r}")
-        import torch
 
         started = time.perf_counter()
         self.send_robot_home()
@@ -104,7 +104,7 @@ class BridgeEnv:
         first makes every reset independent of what the env played before, so an episode's row does not depend on
         the order or batch it was played in.
         """
-        import torch
+        # deferred: ManiSkill is imported only once an env exists (it must see MS_ASSET_DIR first)
         from mani_skill.utils.structs.pose import Pose
 
         robot = self.unwrapped.agent.robot
@@ -193,6 +193,7 @@ def make_env(task: Task | str, sim_backend: str = "cpu", render_backend: str = "
         if backend not in BACKENDS:
             raise ValueError(f"{name} must be one of {', '.join(BACKENDS)}, got {backend!r}")
     asset_dir = maniskill_assets(allow_download=allow_download)
+    # gymnasium and ManiSkill load after MS_ASSET_DIR is set: ManiSkill fixes its asset folder on first import
     import gymnasium as gym
 
     _forget_previous_green_screen()
@@ -242,7 +243,7 @@ def _import_maniskill(asset_dir: AssetDir) -> AssetDir:
     """Imports ManiSkill with ``MS_ASSET_DIR`` at ``asset_dir`` (unless already imported); the folder it uses."""
     if "mani_skill" not in sys.modules:
         os.environ["MS_ASSET_DIR"] = str(asset_dir.path)
-    import mani_skill
+    import mani_skill  # deferred until MS_ASSET_DIR is set: ManiSkill fixes its asset folder on first import
     import mani_skill.envs  # registers the Bridge envs
 
     _route_maniskill_logging()
@@ -261,6 +262,7 @@ def _import_maniskill(asset_dir: AssetDir) -> AssetDir:
 def _forget_previous_green_screen() -> None:
     """ManiSkill 3.0.1 keeps the green-screen object list in a class attribute that it never empties, so a second
     env in the same process would inherit the first one's segmentation ids; clear it before building a new env."""
+    # deferred: ManiSkill is imported only once an env is made (see make_env)
     from mani_skill.envs.tasks.digital_twins.base_env import BaseDigitalTwinEnv
 
     BaseDigitalTwinEnv._objects_to_remove_from_greenscreen.clear()

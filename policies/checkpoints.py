@@ -13,7 +13,10 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
+import huggingface_hub
 import torch
+from huggingface_hub.errors import HfHubHTTPError
+from tokenizers import Tokenizer
 
 METADATA_FILES = ("*.json", "*.model", "**/*.json", "**/*.model")
 """The small files a Hub download fetches first, to validate before the weights: configs, index, tokenizers."""
@@ -65,8 +68,6 @@ def require_file(path: Path, what: str) -> Path:
 def read_tokenizer(path: Path, what: str):
     """A ``tokenizers`` file of a checkpoint (``what`` names it in the error); missing or unreadable is one
     ``CheckpointFileError`` naming the file."""
-    from tokenizers import Tokenizer
-
     require_file(path, what)
     try:
         return Tokenizer.from_file(str(path))
@@ -168,11 +169,8 @@ def resolve_checkpoint(checkpoint: str | Path, validate: Callable[[Path], Any] |
 
 
 def _download(name: str, patterns: Sequence[str]) -> Path:
-    from huggingface_hub import snapshot_download
-    from huggingface_hub.errors import HfHubHTTPError
-
     try:
-        return Path(snapshot_download(name, allow_patterns=list(patterns)))
+        return Path(huggingface_hub.snapshot_download(name, allow_patterns=list(patterns)))
     except (OSError, HfHubHTTPError) as error:
         raise CheckpointNotFoundError(
             f"checkpoint {name!r} is not a local folder and could not be fetched from the Hugging Face Hub "

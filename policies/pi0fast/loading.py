@@ -21,9 +21,11 @@ from policies.checkpoints import (
 )
 from policies.pi0fast.configuration import check_config_kind, read_config
 from policies.pi0fast.fast_tokenizer import FASTTokenizer
+from policies.pi0fast.full import build_full_policy
 from policies.pi0fast.modeling import Pi0FastModel, checkpoint_tensors, load_weights
 from policies.pi0fast.policy import DEFAULT_CHECKPOINT, Pi0FastPolicy
 from policies.pi0fast.processing import PIPELINE_FILES, Normalizer, TextTokenizer
+from policies.pi0fast.tiny import tiny_policy
 
 logger = logging.getLogger(__name__)
 
@@ -40,13 +42,9 @@ def load(checkpoint: str | None = DEFAULT_CHECKPOINT, device: str = "cpu", dtype
         raise ValueError("π0-FAST has no default checkpoint (no Bridge-tuned one is published in LeRobot's layout); "
                          "pass a local folder, a hub id, or 'tiny' for the untrained tiny model")
     if checkpoint == "random-full":  # the full-size architecture with random weights, for timing
-        from policies.pi0fast.full import build_full_policy
-
         return build_full_policy(device=device, dtype=resolve_dtype(dtype, "bfloat16"), execute_steps=execute_steps,
                                  **settings)
     if checkpoint == "tiny":
-        from policies.pi0fast.tiny import tiny_policy
-
         return tiny_policy(device=device, dtype=dtype, execute_steps=execute_steps, **settings)
     folder = resolve_checkpoint(checkpoint, _validate_metadata)
     tensors = checkpoint_tensors(folder)

@@ -12,9 +12,11 @@ import torch
 
 from policies.checkpoints import resolve_checkpoint, resolve_dtype, weight_files, weight_names
 from policies.spatialvla.configuration import read_config
+from policies.spatialvla.full import build_full_policy
 from policies.spatialvla.modeling import build_model, load_weights
 from policies.spatialvla.policy import DEFAULT_CHECKPOINT, SpatialVLAPolicy
 from policies.spatialvla.processing import DEFAULT_UNNORM_KEY, SpatialVLAProcessor
+from policies.spatialvla.tiny import build_tiny_policy
 
 
 def load(checkpoint: str | Path = DEFAULT_CHECKPOINT, device: str | torch.device = "cpu",
@@ -22,12 +24,8 @@ def load(checkpoint: str | Path = DEFAULT_CHECKPOINT, device: str | torch.device
     """The SpatialVLA policy from a checkpoint folder, a Hub id (online), ``"tiny"`` (untrained, no files) or
     ``"random-full"`` (the full-size architecture with random weights, for timing; bfloat16 unless ``dtype``)."""
     if str(checkpoint) == "random-full":
-        from policies.spatialvla.full import build_full_policy
-
         return build_full_policy(device=device, dtype=resolve_dtype(dtype, "bfloat16"), unnorm_key=unnorm_key)
     if str(checkpoint) == "tiny":
-        from policies.spatialvla.tiny import build_tiny_policy
-
         return build_tiny_policy(device=device, dtype=resolve_dtype(dtype), unnorm_key=unnorm_key)
     def validate_metadata(folder: Path) -> None:  # before a Hub id's weights are downloaded
         config = read_config(folder)
