@@ -8,29 +8,24 @@ Each (policy, checkpoint, method) gets the run folder ``DIR/<policy>_<checkpoint
 ``python -m simpler_scale.run`` writes one (so ``compare`` reads it; re-running resumes, a changed config is refused).
 All pending episodes share one queue, grouped by checkpoint so a worker loads each checkpoint once. At the end DIR
 holds ``table.md`` / ``table.csv`` (the paper's Table 3 layout), ``deltas.md`` (each method against its block's
-greedy, paired Newcombe 95 % intervals) and ``table.png``. Exit codes as ``run``: 0, 2 (a mistake in the sweep file
-or the command line; one message naming the key), 1 (an episode's worker died more often than the retry bound
-allows), 130 (interrupted; finished episodes are kept).
+greedy, paired Newcombe 95 % intervals) and ``table.png``. Exit codes as ``run``: 0, 1 (a dead env worker, or an
+episode's worker died more often than the retry bound allows), 2 (a mistake in the sweep file or the command line;
+one message naming the key), 130 (interrupted) and 143 (terminated); finished episodes are kept.
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
-import json
 import logging
 import sys
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import pandas as pd
-import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from simpler_scale.core.methods import MethodError
-from simpler_scale.evaluation.config import ConfigError, available_policies
-from simpler_scale.results.folder import FolderError, prepare_folder
+from simpler_scale.evaluation.cli import EXIT_DONE, ClaimedRuns, UsageError, run_command
+from simpler_scale.evaluation.executors.queue import RunJob
+from simpler_scale.evaluation.grid import PlannedRun, SweepFile, load_sweep, plan_runs
+from simpler_scale.evaluation.run_folder import RUN_LOG
 from simpler_scale.results.summary import write_tables
 
 log = logging.getLogger("simpler_scale")
@@ -39,172 +34,11 @@ GREEDY = "greedy"
 TABLE_MARKDOWN, TABLE_CSV, TABLE_PNG, DELTAS_MARKDOWN = "table.md", "table.csv", "table.png", "deltas.md"
 
 
-class SweepError(ValueError):
-    """A sweep file or command line that cannot be run; reported in one message, exit code 2."""
-
-
-class SweepRun(BaseModel):
-    """One ``runs:`` entry: a policy and checkpoint evaluated with each of ``methods``."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    policy: str
-    checkpoint: str | None = None  # as for run's --checkpoint; None: the backbone's default
-    methods: list[str] = Field(min_length=1)
-
-    @field_validator("policy")
-    @classmethod
-    def _known_policy(cls, value: str) -> str:
-        if value not in available_policies():
-            raise ValueError(f"unknown policy {value!r}; choose from {', '.join(available_policies())}")
-        return value
-
-    @field_validator("methods")
-    @classmethod
-    def _distinct_methods(cls, value: list[str]) -> list[str]:
-        if len(set(value)) < len(value):
-            raise ValueError(f"lists a method twice: {value}")
-        return value
-
-
-class SweepFile(BaseModel):
-    """The sweep file's schema (``configs/sweeps/*.yaml``)."""
-
-    model_config = ConfigDict(extra="forbid")
-
-    name: str = Field(pattern=r"^[A-Za-z0-9._-]+$")
-    tasks: str | list[str] = "all"  # as run's --tasks
-    episodes: str = "0:24"  # as run's --episodes
-    seeds: list[int] = Field(default=[0], min_length=1)
-    set: dict[str, Any] = {}  # overrides for every run, keys as run's --set (e.g. "scale.T0": 0.5)
-    runs: list[SweepRun] = Field(min_length=1)
-
-    @field_validator("episodes", mode="before")
-    @classmethod
-    def _episodes_text(cls, value: Any) -> Any:
-        return str(value) if isinstance(value, int) else value
-
-    @model_validator(mode="after")
-    def _distinct_folders(self) -> SweepFile:
-        seen: dict[str, int] = {}
-        for index, entry in enumerate(self.runs):
-            for method in entry.methods:
-                folder = run_folder_name(entry.policy, entry.checkpoint, method)
-                if folder in seen and seen[folder] != index:
-                    raise ValueError(f"runs.{seen[folder]} and runs.{index} both make run folder {folder!r}")
-                seen[folder] = index
-        return self
-
-
-def run_folder_name(policy: str, checkpoint: str | None, method: str) -> str:
-    """``<policy>_<checkpoint>_<method>``: the checkpoint as written in the sweep file (a path or hub id by its last
-    part), or ``default`` for the backbone's own."""
-    label = Path(checkpoint).name if checkpoint else "default"
-    return f"{policy}_{label or 'checkpoint'}_{method}"
-
-
-def _error_message(error: ValidationError) -> str:
-    errors = error.errors()  # an unknown key first: a misspelt key also reads as a missing one
-    first = next((e for e in errors if e["type"] == "extra_forbidden"), errors[0])
-    where = ".".join(str(part) for part in first["loc"]) or "(top level)"
-    if first["type"] == "extra_forbidden":
-        parent = first["loc"][:-1]
-        model = SweepRun if parent else SweepFile
-        return f"unknown key {where!r}; valid keys: {', '.join(model.model_fields)}"
-    if first["type"] == "missing":
-        return f"key {where!r} is required"
-    return f"key {where!r}: {first['msg'].removeprefix('Value error, ')} (got {first.get('input')!r})"
-
-
-def load_sweep(path: Path) -> SweepFile:
-    try:
-        data = yaml.safe_load(Path(path).read_text())
-    except FileNotFoundError:
-        raise SweepError(f"sweep file {str(path)!r} does not exist") from None
-    except yaml.YAMLError as error:
-        raise SweepError(f"sweep file {str(path)!r} is not valid YAML: {error}") from None
-    if not isinstance(data, dict):
-        raise SweepError(f"sweep file {str(path)!r} must hold a mapping (name, tasks, episodes, seeds, set, runs)")
-    try:
-        return SweepFile.model_validate(data)
-    except ValidationError as error:
-        raise SweepError(f"sweep file {path}: {_error_message(error)}") from None
-
-
-@dataclass
-class PlannedRun:
-    """One run of the grid: its block (policy + checkpoint as written), method and ``RunJob``."""
-
-    block: str
-    method: str
-    job: Any  # executors.RunJob
-
-
-def run_arguments(sweep: SweepFile, entry: SweepRun, method: str, out: Path) -> list[str]:
-    """The ``python -m simpler_scale.run`` command line equivalent to one run of the sweep."""
-    tasks = sweep.tasks if isinstance(sweep.tasks, str) else ",".join(sweep.tasks)
-    argv = ["--policy", entry.policy, "--method", method, "--tasks", tasks, "--episodes", sweep.episodes,
-            "--seeds", ",".join(map(str, sweep.seeds)), "--out", str(out)]
-    if entry.checkpoint is not None:
-        argv += ["--checkpoint", entry.checkpoint]
-    for key, value in sweep.set.items():
-        argv += ["--set", f"{key}={json.dumps(value)}"]  # JSON is YAML: --set reads it back exactly
-    return argv
-
-
-def plan_runs(sweep: SweepFile, out: Path) -> list[PlannedRun]:
-    """Resolves every run of the grid exactly as ``run`` would: config, hash, episodes (nothing is written)."""
-    import envs
-    from simpler_scale import run
-    from simpler_scale.evaluation import run_folder
-    from simpler_scale.evaluation.config import build_run_method, config_hash
-    from simpler_scale.evaluation.executors import RunJob
-    from simpler_scale.evaluation.worker import plan_episodes
-
-    planned = []
-    for index, entry in enumerate(sweep.runs):
-        block = f"{entry.policy} ({entry.checkpoint or 'default'})"
-        for method in entry.methods:
-            folder = out / run_folder_name(entry.policy, entry.checkpoint, method)
-            try:
-                config = run.build_config(run.parse_args(run_arguments(sweep, entry, method, folder)))
-                build_run_method(config, method)
-                tasks = [envs.get_task(name) for name in config["tasks"]]
-                specs = plan_episodes(tasks, config["episodes"], config["seeds"], envs.parse_episodes)
-            except (run.UsageError, ConfigError, MethodError, run_folder.RunFolderError, ValueError) as error:
-                message = " ".join(str(error).split())
-                raise SweepError(f"runs.{index} ({entry.policy}, method {method}): {message}") from None
-            digest = config_hash(config, method, config["checkpoint"])
-            planned.append(PlannedRun(block, method, RunJob(config, digest, folder, specs)))
-    return planned
-
-
-def claim_folders(planned: list[PlannedRun], locks: contextlib.ExitStack) -> None:
-    """Takes every run folder as ``run`` does (writer lock, held in ``locks`` for the sweep; the config check; the
-    claim with the covered plan). A folder that holds episodes of another configuration, or that another process
-    is writing, is refused before any folder is claimed or any episode played."""
-    import envs
-    from simpler_scale.evaluation import run_folder
-
-    plans = []
-    for run_ in planned:
-        job = run_.job
-        try:
-            prepare_folder(job.run_dir)
-            locks.enter_context(run_folder.RunLock(job.run_dir))
-            saved = run_folder.check_compatible(job.run_dir, job.config, job.config_hash, len(job.store.done_keys()))
-        except FolderError as error:
-            raise SweepError(f"{error} (a sweep re-run must keep each run's configuration)") from None
-        plans.append(run_folder.covered_plan(saved, job.config, envs.parse_episodes, envs.get_task))
-    for run_, plan in zip(planned, plans, strict=True):
-        run_folder.claim(run_.job.run_dir, run_.job.config, run_.job.config_hash, plan)
-
-
-def _episode_log(job) -> logging.Logger:
+def _episode_log(job: RunJob) -> logging.Logger:
     """The run folder's own ``run.log``: the episode lines of that run, as ``run`` writes them."""
     episode_log = logging.getLogger(f"simpler_scale.sweep.{job.label}")
     episode_log.handlers.clear()
-    handler = logging.FileHandler(job.run_dir / "run.log")
+    handler = logging.FileHandler(job.run_dir / RUN_LOG)
     handler.setFormatter(logging.Formatter("%(asctime)s %(message)s"))
     episode_log.addHandler(handler)
     episode_log.setLevel(logging.INFO)
@@ -353,64 +187,36 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     return parser.parse_args(argv)
 
 
-def _setup_logging() -> None:
-    log.setLevel(logging.INFO)
-    log.handlers.clear()
-    console = logging.StreamHandler(sys.stderr)
-    console.setFormatter(logging.Formatter("%(message)s"))
-    log.addHandler(console)
-    log.propagate = False
-
-
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
-    try:
-        return _sweep(args)
-    except SweepError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print("interrupted: finished episodes are saved; re-run the same command to resume", file=sys.stderr)
-        return 130
+    return run_command(lambda: _sweep(args))
 
 
 def _sweep(args: argparse.Namespace) -> int:
     for flag in ("workers", "batch_size"):
         if getattr(args, flag) < 1:
-            raise SweepError(f"--{flag.replace('_', '-')} must be >= 1, got {getattr(args, flag)}")
+            raise UsageError(f"--{flag.replace('_', '-')} must be >= 1, got {getattr(args, flag)}")
     sweep = load_sweep(args.sweep)
     out = args.out or Path("runs") / "sweeps" / sweep.name
-    _setup_logging()
     planned = plan_runs(sweep, out)
-    with contextlib.ExitStack() as locks:
-        claim_folders(planned, locks)
-        return _play(args, sweep, planned, out)
+    jobs = [p.job for p in planned]
+    with ClaimedRuns(jobs, executor=args.executor, workers=args.workers, batch_size=args.batch_size,
+                     ray_address=args.ray_address, progress=not args.no_progress) as runs:
+        _announce(args, sweep, jobs)
+        for job in jobs:
+            job.episode_log = _episode_log(job)
+        runs.play(description=f"sweep {sweep.name}")
+        print(write_outputs(planned, out))
+        log.info("sweep results: %s (%s, %s, %s)", out, TABLE_MARKDOWN, DELTAS_MARKDOWN, TABLE_PNG)
+    return EXIT_DONE
 
 
-def _play(args: argparse.Namespace, sweep: SweepFile, planned: list[PlannedRun], out: Path) -> int:
-    pending = sum(len(p.job.pending()) for p in planned)
-    total = sum(len(p.job.specs) for p in planned)
-    print(f"sweep {sweep.name}: {len(planned)} runs, {pending} episodes to play ({total - pending} of {total} "
+def _announce(args: argparse.Namespace, sweep: SweepFile, jobs: list[RunJob]) -> None:
+    pending = sum(len(job.pending()) for job in jobs)
+    total = sum(len(job.specs) for job in jobs)
+    print(f"sweep {sweep.name}: {len(jobs)} runs, {pending} episodes to play ({total - pending} of {total} "
           f"already done) with {args.executor} executor, {args.workers} worker(s), batch size {args.batch_size}",
           file=sys.stderr)
-    for run in planned:
-        run.job.episode_log = _episode_log(run.job)
-    from policies import PolicyOptionError
-    from policies.checkpoints import CheckpointError
-    from simpler_scale.evaluation.executors import ExecutorError, execute_jobs
-
-    try:
-        execute_jobs([p.job for p in planned], executor=args.executor, workers=args.workers,
-                     batch_size=args.batch_size, ray_address=args.ray_address, progress=not args.no_progress,
-                     description=f"sweep {sweep.name}")
-    except (CheckpointError, PolicyOptionError) as error:
-        raise SweepError(str(error)) from None
-    except ExecutorError as error:
-        print(f"error: {error}; finished episodes are saved, re-run the sweep to resume", file=sys.stderr)
-        return 1
-    print(write_outputs(planned, out))
-    log.info("sweep results: %s (%s, %s, %s)", out, TABLE_MARKDOWN, DELTAS_MARKDOWN, TABLE_PNG)
-    return 0
 
 
 if __name__ == "__main__":

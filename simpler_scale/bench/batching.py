@@ -22,8 +22,12 @@ import numpy as np
 import torch
 
 import policies
+from envs.batched import ProcessEnvs, make_batched_env
+from envs.tasks import get_task
 from simpler_scale.core.types import Observation
 from simpler_scale.evaluation.config import build_run_method, resolve
+from simpler_scale.evaluation.plan import EpisodeSpec
+from simpler_scale.evaluation.worker import EpisodeWorker, RunIdentity, policy_settings
 
 TASK = "carrot"
 PARTS = ("policy", "env", "e2e")
@@ -76,9 +80,6 @@ def bench_policy(name: str, sizes: list[int], calls: int) -> None:
 
 
 def bench_env(sizes: list[int], steps: int) -> None:
-    from envs.batched import ProcessEnvs, make_batched_env
-    from envs.tasks import get_task
-
     variants = [("1 in process", 1, lambda: make_batched_env(TASK, 1)),
                 ("1 in a worker process", 1, lambda: ProcessEnvs(get_task(TASK), 1))]
     variants += [(f"{b} worker processes", b, lambda b=b: make_batched_env(TASK, b)) for b in sizes if b > 1]
@@ -102,8 +103,6 @@ def bench_env(sizes: list[int], steps: int) -> None:
 
 
 def bench_end_to_end(sizes: list[int]) -> None:
-    from simpler_scale.evaluation.worker import EpisodeSpec, EpisodeWorker, RunIdentity, policy_settings
-
     config = {**resolve("spatialvla"), "checkpoint": "tiny", "method": "scale"}
     identity = RunIdentity("spatialvla", "tiny", "scale", "bench", "bench")
     rates = []

@@ -23,8 +23,11 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import cv2
 import numpy as np
 
+import policies
+from envs import get_task, make_env
 from simpler_scale.core.traces import StepTrace, TokenTrace
 from simpler_scale.evaluation.recording import (
     HEATMAP_JPEG_QUALITY,
@@ -41,9 +44,6 @@ GOAL_SHARE = 0.10
 def env_stepper(with_policy: bool = True, seed: int = 0) -> tuple[Callable[[], np.ndarray], Callable[[], None]]:
     """A real control step on the carrot task: the untrained tiny SpatialVLA chooses the action (or, without a policy,
     a small random action) and the env executes and renders it. ``step() -> frame`` and ``close()``."""
-    import policies
-    from envs import get_task, make_env
-
     task = get_task("carrot")
     env = make_env(task)
     policy = policies.load("spatialvla", "tiny") if with_policy else None
@@ -125,8 +125,6 @@ def measure(step: Callable[[], np.ndarray], steps: int, episodes: int, model_eve
 
 def encoding_times(frame: np.ndarray, repeats: int = 30) -> dict[str, float]:
     """The two JPEG encodings the worker does per model step, timed alone."""
-    import cv2
-
     attention = np.random.default_rng(0).random(256).astype(np.float32)
     parts = {
         "JPEG camera image": lambda: jpeg(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR), IMAGE_JPEG_QUALITY),

@@ -16,9 +16,12 @@ import tempfile
 import time
 from pathlib import Path
 
+import torch
+
 from simpler_scale.evaluation.config import config_hash, resolve
-from simpler_scale.evaluation.executors import Progress, RunJob, plan_work, run_in_process
-from simpler_scale.evaluation.worker import EpisodeSpec
+from simpler_scale.evaluation.executors.local import run_in_process
+from simpler_scale.evaluation.executors.queue import Progress, RunJob, plan_work
+from simpler_scale.evaluation.plan import EpisodeSpec
 
 OVERHEAD_GOAL, EFFICIENCY_GOAL = 0.10, 0.8
 
@@ -45,7 +48,7 @@ def measure(executor: str, workers: int, episodes: int, folder: Path) -> dict[st
     if executor == "local":
         run_in_process([job], items, batch_size=1, progress=progress)
     else:
-        from simpler_scale.evaluation.executors.ray import RayExecutor
+        from simpler_scale.evaluation.executors.ray import RayExecutor  # deferred: imports Ray
 
         RayExecutor(workers=workers, batch_size=1).run([job], items, progress)
     times = progress.times
@@ -60,8 +63,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.episodes < 3:
         parser.error("--episodes must be >= 3 (2 workers each need a warm-up episode and one measured)")
-    import ray
-    import torch
+    import ray  # deferred: Ray is heavy and only this bench needs it at the start
 
     torch.set_num_threads(1)  # as each Ray worker (num_cpus=1): the local executor gets one core too
     ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)

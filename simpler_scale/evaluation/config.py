@@ -1,5 +1,5 @@
 """Run configuration: ``configs/defaults.yaml`` ← ``configs/<policy>.yaml`` ← ``--config FILE`` ← ``--set key=value``
-← the CLI flags.
+← the CLI flags (``build_config``, for ``run``'s command line and for each run of a sweep alike).
 
 Every layer may only set keys the defaults and the backbone's YAML define (free-form: ``policy_options``,
 ``checkpoint_aliases``), so a typo is an error that lists the valid keys instead of a silently ignored setting. The
@@ -12,21 +12,29 @@ from __future__ import annotations
 import copy
 import hashlib
 import json
-from collections.abc import Mapping
+import typing
+from collections.abc import Iterable, Mapping
 from importlib import resources
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
+import torch
 import yaml
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from envs.tasks import TASKS, get_task, parse_episodes
 from simpler_scale.core.methods import DecodingMethod, MethodError, build_method, method_class, method_parameters
 
 FREE_FORM = ("policy_options", "checkpoint_aliases")
 """Sections whose keys belong to a policy adapter and are validated by it, not here."""
 
-EXECUTION_KEYS = ("batch_size", "executor", "workers", "ray_address")
-"""How a run executes, not what it computes: outside the config hash, so they may change on a resume."""
+METHOD_SECTIONS = ("decoding", "scale", "methods")
+"""The sections of method parameters: the hash holds the parameters the run's method takes from them."""
+
+DECISIVE_KEYS = ("policy", "checkpoint", "method", "policy_options", "env", "dtype", *METHOD_SECTIONS)
+"""The ``RunConfig`` keys that decide an episode's outcome: ``config_hash`` covers these and only these. Every other
+key says where, how fast or which episodes a run plays (device, executor, workers, batch size, record, the plan,
+aliases, the validation bound ``largest_vocab_slice``), so it may change on a resume."""
 
 RUN_RECORD_KEYS = ("config_hash",)
 """Keys a run folder's ``config.yaml`` adds; accepted (and ignored) in ``--config`` so a run can be fed back."""
@@ -130,8 +138,6 @@ class RunConfig(_Section):
     @field_validator("tasks", mode="before")
     @classmethod
     def _task_names(cls, value: Any) -> list[str]:
-        from envs.tasks import TASKS, get_task
-
         names = value.split(",") if isinstance(value, str) else value
         if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
             raise ValueError("takes task names")
@@ -176,8 +182,6 @@ class RunConfig(_Section):
 
     @model_validator(mode="after")
     def _plan_and_bounds(self) -> RunConfig:
-        from envs.tasks import get_task, parse_episodes
-
         for name in self.tasks:
             try:
                 parse_episodes(self.episodes, get_task(name))
@@ -198,33 +202,51 @@ class _Problem(ValueError):
         self.key, self.value, self.allowed = key, value, allowed
 
 
-def _allowed(loc: tuple, model: type[BaseModel] = RunConfig) -> str | None:
-    """The ``description`` of the field at ``loc``: what the schema allows there."""
-    field = None
+def _field_at(loc: tuple, model: type[BaseModel]) -> tuple[Any, type[BaseModel] | None]:
+    """The field at ``loc`` (None for the top level) and the model that holds it; list indices are skipped."""
+    field, holder = None, model
     for part in loc:
-        if not (isinstance(model, type) and issubclass(model, BaseModel)) or part not in model.model_fields:
-            return field.description if field is not None else None
-        field = model.model_fields[part]
-        model = field.annotation
-    return field.description if field is not None else None
+        if isinstance(part, int):
+            continue
+        holder = _model_in(field.annotation) if field is not None else model
+        if holder is None or part not in holder.model_fields:
+            return None, holder
+        field = holder.model_fields[part]
+    return field, holder
 
 
-def _validation_message(error: ValidationError) -> str:
-    """One line for the first problem: ``key = value: what is allowed``."""
-    first = error.errors()[0]
+def _model_in(annotation: Any) -> type[BaseModel] | None:
+    """The model an annotation holds: itself, or the item of a ``list[Model]`` / ``Model | None``."""
+    if isinstance(annotation, type) and issubclass(annotation, BaseModel):
+        return annotation
+    return next(filter(None, map(_model_in, typing.get_args(annotation))), None)
+
+
+def validation_message(error: ValidationError, model: type[BaseModel] = RunConfig, *, as_setting: bool = True) -> str:
+    """One line for the first problem (an unknown key first: a misspelt key also reads as a missing one), naming the
+    key and what is allowed there (the field's ``description``, else pydantic's reason). A bad value reads as a
+    setting, ``key = value: allowed`` (as ``--set`` writes it), or with ``as_setting=False`` as a key of a file,
+    ``key 'key': reason (got value)``."""
+    errors = error.errors()
+    first = next((e for e in errors if e["type"] == "extra_forbidden"), errors[0])
     if isinstance(first.get("ctx", {}).get("error"), _Problem):
         problem = first["ctx"]["error"]
         return f"{problem.key} = {problem.value!r}: {problem.allowed}"
-    loc = tuple(p for p in first["loc"] if not isinstance(p, int))
-    key = ".".join(str(p) for p in loc)
-    if first["type"] == "missing":
-        return f"{key} is missing: set it to {_allowed(loc) or 'a value'}"
-    if first["type"] == "value_error":
-        reason = first["msg"].removeprefix("Value error, ")
+    key = ".".join(str(part) for part in first["loc"]) or "(top level)"
+    field, holder = _field_at(tuple(first["loc"]), model)
+    allowed = field.description if field is not None else None
+    if first["type"] == "extra_forbidden":
+        problem = f"unknown key {key!r}; valid keys: {', '.join(holder.model_fields) if holder else '(none)'}"
+    elif first["type"] == "missing":
+        problem = f"key {key!r} is required" + (f"; set it to {allowed}" if allowed else "")
     else:
-        reason = f"must be {_allowed(loc) or first['msg']}"
-    more = len(error.errors()) - 1
-    return f"{key} = {first['input']!r}: {reason}" + (f" (and {more} more problem{'s' * (more > 1)})" if more else "")
+        reason = first["msg"].removeprefix("Value error, ")
+        if first["type"] != "value_error" and allowed:
+            reason = f"must be {allowed}"
+        value = first.get("input")
+        problem = f"{key} = {value!r}: {reason}" if as_setting else f"key {key!r}: {reason} (got {value!r})"
+    more = len(errors) - 1
+    return problem + (f" (and {more} more problem{'s' * (more > 1)})" if more else "")
 
 
 def _config_file(name: str) -> Path:
@@ -269,17 +291,25 @@ def _merge(base: dict, update: dict, where: str = "") -> dict:
     return merged
 
 
-def parse_override(text: str) -> dict[str, Any]:
-    """``a.b=value`` → {"a": {"b": value}}; the value is read as YAML (numbers, booleans, lists, null)."""
-    key, sep, raw = text.partition("=")
-    if not sep or not key.strip():
-        raise ConfigError(f"--set takes key=value, got {text!r}")
-    try:
-        value = yaml.safe_load(raw) if raw.strip() else ""
-    except yaml.YAMLError:
-        value = raw
-    if ":" in raw and isinstance(value, int | float):
-        value = raw.strip()  # YAML 1.1 reads 0:24 as a base-60 number; here it is an episode range
+Override = str | tuple[str, Any]
+"""One ``--set``: its text ``a.b=value``, or the pair ``("a.b", value)`` (a sweep file's ``set:`` entry)."""
+
+
+def parse_override(override: Override) -> dict[str, Any]:
+    """``a.b=value`` or ``("a.b", value)`` → {"a": {"b": value}}; a text's value is read as YAML (numbers,
+    booleans, lists, null)."""
+    if isinstance(override, tuple):
+        key, value = override
+    else:
+        key, sep, raw = override.partition("=")
+        if not sep or not key.strip():
+            raise ConfigError(f"--set takes key=value, got {override!r}")
+        try:
+            value = yaml.safe_load(raw) if raw.strip() else ""
+        except yaml.YAMLError:
+            value = raw
+        if ":" in raw and isinstance(value, int | float):
+            value = raw.strip()  # YAML 1.1 reads 0:24 as a base-60 number; here it is an episode range
     nested: dict[str, Any] = value
     for part in reversed(key.strip().split(".")):
         nested = {part: nested}
@@ -291,13 +321,14 @@ def validate(config: Mapping[str, Any]) -> dict[str, Any]:
     try:
         return RunConfig.model_validate(dict(config)).model_dump()
     except ValidationError as error:
-        raise ConfigError(_validation_message(error)) from None
+        raise ConfigError(validation_message(error)) from None
 
 
-def resolve(policy: str | None, config_file: str | Path | None = None, overrides: list[str] = (),
+def resolve(policy: str | None, config_file: str | Path | None = None, overrides: Iterable[Override] = (),
             settings: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """The full, validated configuration of a run. ``policy`` may be None when ``config_file`` names it (a run
-    folder's own ``config.yaml``); ``settings`` (flat keys, e.g. from CLI flags) apply last."""
+    folder's own ``config.yaml``); ``overrides`` are ``--set``s; ``settings`` (flat keys, e.g. from CLI flags) apply
+    last."""
     user = {}
     if config_file is not None:
         user = {k: v for k, v in _read_yaml(Path(config_file)).items() if k not in RUN_RECORD_KEYS}
@@ -310,8 +341,8 @@ def resolve(policy: str | None, config_file: str | Path | None = None, overrides
         raise ConfigError(f"policy = {policy!r}: must be one of {', '.join(available_policies())}")
     backbone = _read_yaml(_config_file(f"{policy}.yaml"))
     config = _merge({**_read_yaml(_config_file("defaults.yaml")), **backbone}, user)
-    for text in overrides:
-        config = _merge(config, parse_override(text))
+    for override in overrides:
+        config = _merge(config, parse_override(override))
     config = _merge(config, dict(settings or {}))
     return validate(config)
 
@@ -338,23 +369,40 @@ def build_run_method(config: dict[str, Any], method: str) -> DecodingMethod:
         raise ConfigError(str(error)) from None
 
 
-def resolve_checkpoint_alias(config: dict[str, Any], checkpoint: str | None) -> str | None:
-    """The checkpoint to load: the given one (an alias from the YAML is expanded) or the backbone's default."""
-    checkpoint = checkpoint or config["checkpoint"]
-    return config["checkpoint_aliases"].get(checkpoint, checkpoint)
+def build_config(policy: str | None, config_file: str | Path | None = None, overrides: Iterable[Override] = (),
+                 settings: Mapping[str, Any] | None = None) -> dict[str, Any]:
+    """The configuration a run plays (``resolve``'s, its checkpoint alias expanded), refused here when it cannot run
+    on any env: no checkpoint to default to, a decoding method for the scripted expert, CUDA where there is none, a
+    method that cannot be built. ``run``'s command line and every run of a sweep are built by this one function."""
+    config = resolve(policy, config_file, overrides, settings)
+    config["checkpoint"] = config["checkpoint_aliases"].get(config["checkpoint"], config["checkpoint"])
+    if config["checkpoint"] is None:
+        raise ConfigError(f"policy {config['policy']!r} has no official checkpoint to default to; pass --checkpoint "
+                          f"with a local folder or hub id, or --checkpoint tiny for the untrained tiny model")
+    if config["policy"] == "scripted" and config["method"] != "greedy":
+        raise ConfigError("the scripted expert takes no decoding method: use --method greedy (the default)")
+    _check_cuda(config)
+    build_run_method(config, config["method"])
+    return config
+
+
+def _check_cuda(config: dict[str, Any]) -> None:
+    needs = [f"device = {config['device']!r}"] if str(config["device"]).startswith("cuda") else []
+    needs += [f"env.{key} = {value!r}" for key, value in config["env"].items() if value != "cpu"]
+    if not needs:
+        return
+    if not torch.cuda.is_available():
+        raise ConfigError(f"{needs[0]}: CUDA is not available on this machine; use cpu")
+    index = str(config["device"]).partition(":")[2]
+    if index and int(index) >= torch.cuda.device_count():
+        raise ConfigError(f"{needs[0]}: this machine has {torch.cuda.device_count()} CUDA device(s)")
 
 
 def decisive_settings(config: dict[str, Any], method: str, checkpoint: str) -> dict[str, Any]:
-    """Everything that decides an episode's outcome (not where, how fast, or which episodes are planned)."""
-    return {
-        "policy": config["policy"],
-        "checkpoint": checkpoint,
-        "method": method,
-        "method_params": method_settings(config, method),
-        "policy_options": config["policy_options"],
-        "env": config["env"],
-        "dtype": config["dtype"],
-    }
+    """The ``DECISIVE_KEYS`` of a run of ``method`` on ``checkpoint``, the method sections as the parameters
+    ``method`` takes from them (``method_params``)."""
+    settings = {key: config[key] for key in DECISIVE_KEYS if key not in METHOD_SECTIONS}
+    return {**settings, "checkpoint": checkpoint, "method": method, "method_params": method_settings(config, method)}
 
 
 def config_hash(config: dict[str, Any], method: str, checkpoint: str) -> str:

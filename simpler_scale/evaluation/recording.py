@@ -33,6 +33,7 @@ import cv2
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
+from rerun.chunk import RrdReader
 
 from simpler_scale.core.types import ACTION_COMPONENTS
 
@@ -316,8 +317,6 @@ class EpisodeRecorder:
 def read_entities(path: Path | str) -> dict[str, list[dict[str, Any]]]:
     """Reads a recording back with Rerun's own reader: entity path (no leading /) → its rows as {column: value},
     sorted by ``step`` (static rows, whose step is None, first). For tests and analysis scripts."""
-    from rerun.chunk import RrdReader
-
     rows: dict[str, list[dict[str, Any]]] = defaultdict(list)
     for chunk in RrdReader(Path(path)).stream():
         batch = chunk.to_record_batch().to_pydict()

@@ -26,6 +26,7 @@ from simpler_scale.results.folder import FolderError, fsync_folder, write_atomic
 
 LOCK_FILE = ".lock"
 CONFIG_FILE = "config.yaml"
+RUN_LOG = "run.log"
 PLAN_KEYS = ("tasks", "episodes", "seeds")
 
 

@@ -1,9 +1,8 @@
-"""The evaluation loop: a driver that pulls pending episodes and workers that play them in lock-step batches.
+"""The episode worker: one policy replica and its envs, playing batches of ``EpisodeSpec``s in lock-step.
 
-Episodes are planned as plain ``EpisodeSpec`` values and each one is decided by its spec alone (its method's
-generator is seeded from task, episode id and seed, and its uncertainty history is its own), so a resumed, sharded
-or batched run gives the same rows as an uninterrupted one-at-a-time run. Only the driver writes results: an
-``EpisodeWorker`` returns ``EpisodeResult``s and the driver appends their rows to the run's ``ResultsStore``.
+Each episode is decided by its spec alone (its method's generator is seeded from the spec, its uncertainty history
+is its own; see ``evaluation.plan``). Only the driver writes results: an ``EpisodeWorker`` returns
+``EpisodeResult``s and the driver appends their rows to the run's ``ResultsStore`` (``executors``).
 """
 
 from __future__ import annotations
@@ -11,8 +10,6 @@ from __future__ import annotations
 import contextlib
 import logging
 import time
-import zlib
-from collections.abc import Callable, Iterable, Iterator
 from dataclasses import asdict, dataclass, field
 from datetime import UTC, datetime
 from pathlib import Path
@@ -20,27 +17,15 @@ from typing import Any
 
 import numpy as np
 
+import policies
+from envs.batched import make_batched_env
 from simpler_scale.core.attention import AttentionMapCapture
 from simpler_scale.core.traces import StepRecord, episode_statistics
+from simpler_scale.evaluation.config import build_run_method
+from simpler_scale.evaluation.plan import EpisodeSpec
 from simpler_scale.evaluation.recording import EpisodeRecorder
 
 log = logging.getLogger("simpler_scale")
-
-
-@dataclass(frozen=True)
-class EpisodeSpec:
-    task: str
-    episode_id: int
-    seed: int
-
-    @property
-    def key(self) -> tuple[str, int, int]:
-        return (self.task, self.episode_id, self.seed)
-
-    @property
-    def sampler_seed(self) -> int:
-        """The method's generator seed: a function of the spec only, so results do not depend on run order."""
-        return zlib.crc32(f"{self.task}/{self.episode_id}/{self.seed}".encode())
 
 
 @dataclass(frozen=True)
@@ -59,23 +44,6 @@ class EpisodeResult:
     spec: EpisodeSpec
     row: dict  # the episodes.jsonl row (ROW_COLUMNS of simpler_scale.results.episodes)
     steps: list[StepRecord]  # one per executed env step, in order
-
-
-def plan_episodes(tasks: Iterable[Any], episodes: str, seeds: Iterable[int],
-                  parse_episodes: Callable[[str, Any], list[int]]) -> list[EpisodeSpec]:
-    """Task-major order (one env per task), then seed, then episode id."""
-    return [EpisodeSpec(task.name, episode_id, seed)
-            for task in tasks for seed in seeds for episode_id in parse_episodes(episodes, task)]
-
-
-def batches(specs: list[EpisodeSpec], batch_size: int) -> Iterator[list[EpisodeSpec]]:
-    """Consecutive groups of at most ``batch_size`` specs of one task, in plan order."""
-    if batch_size < 1:
-        raise ValueError(f"batch size must be >= 1, got {batch_size}")
-    for task in dict.fromkeys(s.task for s in specs):
-        of_task = [s for s in specs if s.task == task]
-        for start in range(0, len(of_task), batch_size):
-            yield of_task[start:start + batch_size]
 
 
 def recording_path(run_dir: Path, spec: EpisodeSpec) -> Path:
@@ -123,8 +91,6 @@ class EpisodeWorker:
     """One policy replica + its envs (one batched env per task, made lazily). Plays batches in lock-step."""
 
     def __init__(self, policy_settings: dict, env_settings: dict, batch_size: int):
-        import policies
-
         if batch_size < 1:
             raise ValueError(f"batch size must be >= 1, got {batch_size}")
         self.policy = policies.load(policy_settings["policy"], policy_settings["checkpoint"],
@@ -136,8 +102,6 @@ class EpisodeWorker:
 
     def _env(self, task: str):
         if task not in self._envs:
-            from envs.batched import make_batched_env
-
             for other in list(self._envs):  # one task at a time: free the previous task's envs first
                 self._envs.pop(other).close()
             self._envs[task] = make_batched_env(task, self.batch_size, **self.env_settings)
@@ -146,8 +110,6 @@ class EpisodeWorker:
     def play(self, specs: list[EpisodeSpec], *, config: dict, identity: RunIdentity, run_dir: Path | None,
              record: bool, rerun_connect: str | None = None) -> list[EpisodeResult]:
         """Plays ``specs`` (one task, at most ``batch_size``) to the task's step limit; one result per spec."""
-        from simpler_scale.evaluation.config import build_run_method
-
         if not specs or len(specs) > self.batch_size or len({s.task for s in specs}) != 1:
             raise ValueError(f"play() takes 1..{self.batch_size} specs of one task, got {[s.key for s in specs]}")
         env = self._env(specs[0].task)

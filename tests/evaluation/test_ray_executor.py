@@ -14,8 +14,9 @@ import time
 import pytest
 
 from simpler_scale.evaluation.config import config_hash, resolve
-from simpler_scale.evaluation.executors import ExecutorError, Progress, RunJob, execute_jobs, plan_work
-from simpler_scale.evaluation.worker import EpisodeSpec
+from simpler_scale.evaluation.executors import ExecutorError, execute_jobs
+from simpler_scale.evaluation.executors.queue import Progress, RunJob, plan_work
+from simpler_scale.evaluation.plan import EpisodeSpec
 
 # Not outcomes: timings, and the label of how the asset folder was found (a process that set MS_ASSET_DIR itself
 # reads it back as "MS_ASSET_DIR"; Ray workers started after that inherit it) — the folder is the same.

@@ -2,11 +2,9 @@
 
 from __future__ import annotations
 
-import json
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pandas as pd
@@ -14,6 +12,7 @@ import pytest
 import yaml
 
 from simpler_scale.run import main
+from tests.evaluation.commands import rows, signal_after_first_episode, start, wait_for
 
 pytestmark = pytest.mark.sim
 
@@ -116,27 +115,13 @@ def test_other_configuration_in_the_same_folder_is_refused(demo_run, capsys):
     assert "method: 'scale' → 'greedy'" in capsys.readouterr().err
 
 
-def _rows(path: Path) -> list[dict]:
-    if not path.exists():
-        return []
-    return [json.loads(line) for line in path.read_text().splitlines() if line.endswith("}")]
-
-
 SCRIPTED_CARROT = ["--policy", "scripted", "--tasks", "carrot", "--out"]
 COMPARED = ["task", "episode_id", "seed", "success", "first_success_step", "any_grasped", "any_consecutive_grasp",
             "steps", "config_hash"]
 
 
 def _popen(out: Path, *args: str) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "simpler_scale.run", *SCRIPTED_CARROT, str(out), *args,
-                             "--no-progress"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-
-
-def _wait_for(predicate, process: subprocess.Popen, seconds: float = 300) -> None:
-    deadline = time.monotonic() + seconds
-    while not predicate() and time.monotonic() < deadline and process.poll() is None:
-        time.sleep(0.2)
-    assert predicate(), process.communicate()
+    return start("simpler_scale.run", *SCRIPTED_CARROT, str(out), *args, "--no-progress")
 
 
 @pytest.fixture(scope="module")
@@ -144,7 +129,7 @@ def scripted_run(tmp_path_factory):
     """Two writers into one folder at once: the second is refused naming the first; every episode appears once."""
     out = tmp_path_factory.mktemp("scripted") / "run"
     first = _popen(out, "--episodes", "0:2")
-    _wait_for(lambda: (out / "run.log").exists() and "invocation" in (out / "run.log").read_text(), first)
+    wait_for(lambda: (out / "run.log").exists() and "invocation" in (out / "run.log").read_text(), first)
     second = run_cli(*SCRIPTED_CARROT, str(out), "--episodes", "0:2", "--no-progress", timeout=300)
     _, stderr = first.communicate(timeout=600)
     assert first.returncode == 0, stderr
@@ -156,7 +141,7 @@ def test_a_second_concurrent_writer_is_refused(scripted_run):
     assert second.returncode == 2, second.stderr
     assert "is being written by another run (pid " in second.stderr and " on host " in second.stderr
     assert "Traceback" not in second.stderr
-    assert sorted(r["episode_id"] for r in _rows(out / "episodes.jsonl")) == [0, 1]
+    assert sorted(r["episode_id"] for r in rows(out / "episodes.jsonl")) == [0, 1]
 
 
 def test_a_run_is_reproduced_from_its_own_config(scripted_run, tmp_path):
@@ -183,18 +168,16 @@ def test_a_resume_with_nothing_left_prints_no_bar_and_keeps_the_covered_plan(scr
 def test_a_signal_keeps_finished_episodes_and_writes_the_tables(signum, code, cause, tmp_path):
     out = tmp_path / "run"
     process = _popen(out, "--episodes", "0:3")
-    _wait_for(lambda: len(_rows(out / "episodes.jsonl")) >= 1, process)
-    process.send_signal(signum)
-    _, stderr = process.communicate(timeout=300)
+    stderr = signal_after_first_episode(process, out / "episodes.jsonl", signum)
     assert process.returncode == code, stderr
     assert "Traceback" not in stderr
-    finished = _rows(out / "episodes.jsonl")
+    finished = rows(out / "episodes.jsonl")
     assert 1 <= len(finished) < 3
     assert len(pd.read_parquet(out / "episodes.parquet")) == len(finished)
     assert (out / "summary.md").exists()
     assert f"interrupted by {cause}" in (out / "run.log").read_text()
     assert main([*SCRIPTED_CARROT, str(out), "--episodes", "0:3", "--no-progress"]) == 0
-    assert sorted(r["episode_id"] for r in _rows(out / "episodes.jsonl")) == [0, 1, 2]
+    assert sorted(r["episode_id"] for r in rows(out / "episodes.jsonl")) == [0, 1, 2]
 
 
 def test_a_failed_command_never_blocks_the_corrected_one(tmp_path, capsys):
@@ -211,4 +194,4 @@ def test_a_failed_command_never_blocks_the_corrected_one(tmp_path, capsys):
     assert main([*SCRIPTED_CARROT, str(out), "--episodes", "0", "--no-progress"]) == 0
     saved = yaml.safe_load((out / "config.yaml").read_text())
     assert saved["scale"]["alpha"] == 0.8 and saved["tasks"] == ["carrot"] and saved["config_hash"] != "stale-hash"
-    assert [r["episode_id"] for r in _rows(out / "episodes.jsonl")] == [0]
+    assert [r["episode_id"] for r in rows(out / "episodes.jsonl")] == [0]

@@ -5,6 +5,10 @@ from __future__ import annotations
 
 import contextlib
 import math
+import os
+import signal
+import subprocess
+import sys
 from pathlib import Path
 
 import matplotlib.image
@@ -14,8 +18,11 @@ import yaml
 
 from simpler_scale import sweep
 from simpler_scale.compare import load_run, paired_table
-from simpler_scale.evaluation.executors import plan_work, take_next
+from simpler_scale.evaluation import grid
+from simpler_scale.evaluation.cli import claim_folders, take_folders
+from simpler_scale.evaluation.executors.queue import plan_work, replica_key, take_next
 from simpler_scale.results.episodes import ROW_COLUMNS
+from tests.evaluation.commands import rows, signal_after_first_episode, start
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -66,21 +73,22 @@ def test_missing_sweep_file_and_bad_flags_exit_2(tmp_path, capsys):
 
 
 def test_shipped_sweep_files_are_valid():
-    table3 = sweep.load_sweep(REPO / "configs" / "sweeps" / "table3.yaml")
+    table3 = grid.load_sweep(REPO / "configs" / "sweeps" / "table3.yaml")
     assert (table3.tasks, table3.episodes, table3.seeds) == ("all", "0:24", [0, 1, 2])
     assert [(r.policy, r.checkpoint) for r in table3.runs] == [
         ("spatialvla", "zero-shot"), ("spatialvla", "fine-tuned"), ("pi0fast", "/models/pi0fast-bridge")]
     assert all(r.methods == ["greedy", "sampling", "topk", "topp", "scale"] for r in table3.runs)
-    smoke = sweep.load_sweep(REPO / "configs" / "sweeps" / "smoke.yaml")
+    smoke = grid.load_sweep(REPO / "configs" / "sweeps" / "smoke.yaml")
     assert smoke.tasks == ["carrot"] and smoke.episodes == "0:2"
     assert all(r.checkpoint == "tiny" and r.methods == ["greedy", "scale"] for r in smoke.runs)
 
 
-def plan(tmp_path: Path, data: dict) -> list[sweep.PlannedRun]:
+def plan(tmp_path: Path, data: dict) -> list[grid.PlannedRun]:
     """The grid's runs with their folders claimed as a sweep claims them (the locks are released on return)."""
-    planned = sweep.plan_runs(sweep.load_sweep(write_sweep(tmp_path, data)), tmp_path / "out")
+    planned = grid.plan_runs(grid.load_sweep(write_sweep(tmp_path, data)), tmp_path / "out")
+    jobs = [p.job for p in planned]
     with contextlib.ExitStack() as locks:
-        sweep.claim_folders(planned, locks)
+        claim_folders(jobs, take_folders(jobs, locks))
     return planned
 
 
@@ -92,9 +100,9 @@ def test_each_run_gets_the_folder_and_config_of_the_equivalent_run_command(tmp_p
     planned = plan(tmp_path, data)
     assert [p.job.label for p in planned] == ["spatialvla_tiny_greedy", "spatialvla_tiny_scale"]
     scale = planned[1].job
-    reference = run.build_config(run.parse_args(["--policy", "spatialvla", "--checkpoint", "tiny", "--method", "scale",
-                                                 "--tasks", "carrot", "--episodes", "0:2", "--seeds", "0,1",
-                                                 "--set", "scale.T0=0.5", "--set", "methods.topk.k=20"]))
+    reference = run.config_from_args(run.parse_args(["--policy", "spatialvla", "--checkpoint", "tiny", "--method",
+                                                     "scale", "--tasks", "carrot", "--episodes", "0:2", "--seeds",
+                                                     "0,1", "--set", "scale.T0=0.5", "--set", "methods.topk.k=20"]))
     assert scale.config == reference
     assert scale.config_hash == config_hash(reference, "scale", "tiny")
     assert [s.key for s in scale.specs] == [("carrot", 0, 0), ("carrot", 1, 0), ("carrot", 0, 1), ("carrot", 1, 1)]
@@ -137,8 +145,6 @@ def test_one_queue_grouped_by_checkpoint_skips_finished_episodes(tmp_path):
     order = [(jobs[i.job].label, [s.episode_id for s in i.specs]) for i in items]
     assert order == [("spatialvla_tiny_greedy", [0, 2]), ("spatialvla_tiny_scale", [0, 1]),
                      ("spatialvla_tiny_scale", [2]), ("pi0fast_tiny_greedy", [0, 1]), ("pi0fast_tiny_greedy", [2])]
-    from simpler_scale.evaluation.executors import replica_key
-
     pi0fast = replica_key(jobs[items[3].job].config)
     queue = list(items)
     assert take_next(queue, jobs, pi0fast) is items[3], "a worker holding pi0-FAST keeps playing pi0-FAST"
@@ -204,3 +210,37 @@ def test_smoke_sweep_end_to_end_then_resumes_with_nothing_to_play(tmp_path, capf
     assert "0 episodes to play (4 of 4 already done)" in capfd.readouterr().err
     assert sum(1 for _ in (out / "spatialvla_tiny_scale" / "episodes.jsonl").open()) == 2
     assert compare_main([str(out / "spatialvla_tiny_greedy"), str(out / "spatialvla_tiny_scale")]) == 0
+
+
+SCRIPTED_SWEEP = {"name": "scripted", "tasks": ["carrot"], "episodes": "0:3",
+                  "runs": [{"policy": "scripted", "methods": ["greedy"]}]}
+
+
+def test_an_asset_dir_without_the_assets_exits_2_with_one_line(tmp_path):
+    """As ``run`` (tests/envs/test_envs.py): an explicit MS_ASSET_DIR that lacks the assets is a user's mistake."""
+    (tmp_path / "empty").mkdir()
+    result = subprocess.run([sys.executable, "-m", "simpler_scale.sweep", str(write_sweep(tmp_path, SCRIPTED_SWEEP)),
+                             "--out", str(tmp_path / "out"), "--no-progress"],
+                            env={**os.environ, "MS_ASSET_DIR": str(tmp_path / "empty")}, capture_output=True,
+                            text=True, timeout=300)
+    assert result.returncode == 2, result.stderr
+    errors = [line for line in result.stderr.splitlines() if line.startswith("error: ")]
+    assert len(errors) == 1 and f"MS_ASSET_DIR={tmp_path / 'empty'} lacks" in errors[0], result.stderr
+    assert "Traceback" not in result.stderr
+    assert not (tmp_path / "out" / "scripted_default_greedy" / "config.yaml").exists(), "no folder is claimed"
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_sigterm_ends_a_sweep_with_143_and_keeps_finished_episodes(tmp_path):
+    out = tmp_path / "out"
+    episodes = out / "scripted_default_greedy" / "episodes.jsonl"
+    process = start("simpler_scale.sweep", str(write_sweep(tmp_path, SCRIPTED_SWEEP)), "--out", str(out),
+                    "--no-progress")
+    stderr = signal_after_first_episode(process, episodes, signal.SIGTERM)
+    assert process.returncode == 143, stderr
+    assert "terminated: finished episodes are saved" in stderr and "interrupted by SIGTERM" in stderr
+    assert "Traceback" not in stderr
+    assert 1 <= len(rows(episodes)) < 3
+    assert sweep.main([str(write_sweep(tmp_path, SCRIPTED_SWEEP)), "--out", str(out), "--no-progress"]) == 0
+    assert sorted(r["episode_id"] for r in rows(episodes)) == [0, 1, 2]

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 
 from simpler_scale.evaluation.config import resolve
-from simpler_scale.evaluation.worker import EpisodeSpec, EpisodeWorker, RunIdentity, batches, policy_settings
+from simpler_scale.evaluation.plan import EpisodeSpec, batches
+from simpler_scale.evaluation.worker import EpisodeWorker, RunIdentity, policy_settings
 from simpler_scale.results.episodes import ROW_COLUMNS
 
 IDENTITY = RunIdentity(policy="scripted", checkpoint="privileged", method="greedy", config_hash="test",

@@ -18,15 +18,9 @@ from dataclasses import dataclass
 import ray
 from ray.exceptions import RayActorError, RayTaskError
 
-from simpler_scale.evaluation.executors import (
-    ExecutorError,
-    Progress,
-    RunJob,
-    WorkerHolder,
-    WorkItem,
-    replica_key,
-    take_next,
-)
+from simpler_scale.evaluation.executors import ExecutorError
+from simpler_scale.evaluation.executors.local import WorkerHolder
+from simpler_scale.evaluation.executors.queue import Progress, RunJob, WorkItem, replica_key, take_next
 
 log = logging.getLogger("simpler_scale")
 
