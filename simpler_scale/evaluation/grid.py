@@ -102,7 +102,7 @@ class PlannedRun:
     job: RunJob
 
 
-def run_settings(sweep: SweepFile, entry: SweepRun, method: str) -> dict[str, Any]:
+def _run_settings(sweep: SweepFile, entry: SweepRun, method: str) -> dict[str, Any]:
     """The flags of the ``run`` command equivalent to one run of the grid (its ``--set``s are ``sweep.set``)."""
     settings = {"method": method, "tasks": sweep.tasks, "episodes": sweep.episodes, "seeds": sweep.seeds}
     return settings if entry.checkpoint is None else {**settings, "checkpoint": entry.checkpoint}
@@ -117,7 +117,7 @@ def plan_runs(sweep: SweepFile, out: Path) -> list[PlannedRun]:
             folder = out / run_folder_name(entry.policy, entry.checkpoint, method)
             try:
                 config = build_config(entry.policy, overrides=list(sweep.set.items()),
-                                      settings=run_settings(sweep, entry, method))
+                                      settings=_run_settings(sweep, entry, method))
                 job = RunJob.from_config(config, folder)
             except ValueError as error:  # ConfigError, MethodError, a bad episode list
                 message = " ".join(str(error).split())
