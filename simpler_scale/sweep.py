@@ -20,8 +20,7 @@ import logging
 import sys
 from pathlib import Path
 
-import pandas as pd
-
+from simpler_scale.analysis.sweep_tables import DELTAS_MARKDOWN, TABLE_MARKDOWN, TABLE_PNG, write_sweep_outputs
 from simpler_scale.evaluation.cli import EXIT_DONE, ClaimedRuns, UsageError, run_command
 from simpler_scale.evaluation.executors.queue import RunJob
 from simpler_scale.evaluation.grid import PlannedRun, SweepFile, load_sweep, plan_runs
@@ -29,9 +28,6 @@ from simpler_scale.evaluation.run_folder import RUN_LOG
 from simpler_scale.results.summary import write_tables
 
 log = logging.getLogger("simpler_scale")
-
-GREEDY = "greedy"
-TABLE_MARKDOWN, TABLE_CSV, TABLE_PNG, DELTAS_MARKDOWN = "table.md", "table.csv", "table.png", "deltas.md"
 
 
 def _episode_log(job: RunJob) -> logging.Logger:
@@ -44,134 +40,6 @@ def _episode_log(job: RunJob) -> logging.Logger:
     episode_log.setLevel(logging.INFO)
     return episode_log  # propagates to the console handler of "simpler_scale"
 
-
-# --- Outputs -----------------------------------------------------------------------------------------------------
-
-
-def sweep_table(planned: list[PlannedRun]) -> pd.DataFrame:
-    """The paper's Table 3 layout: per block the greedy row, then "+ method" rows; mean ± sample std over seeds
-    (``results.summarize`` of each run folder)."""
-    from simpler_scale.results.summary import summarize
-
-    rows = []
-    for block in dict.fromkeys(p.block for p in planned):
-        runs = sorted((p for p in planned if p.block == block), key=lambda p: p.method != GREEDY)
-        for run in runs:
-            summary = summarize(run.job.store.frame())
-            if summary.empty:
-                continue
-            row = summary.iloc[0].to_dict()
-            rows.append({"block": block, "row": run.method if run.method == GREEDY else f"+ {run.method}",
-                         "run": run.job.label, **row})
-    return pd.DataFrame(rows)
-
-
-def table_markdown(table: pd.DataFrame) -> str:
-    from simpler_scale.results.summary import AVERAGE, format_cell, ordered_tasks
-
-    tasks = ordered_tasks(c for c in table.columns if f"{c}_std" in table.columns and c != AVERAGE
-                          and not c.startswith("any_step_"))
-    header = ["model", "method", "seeds", "episodes", *tasks, AVERAGE]
-    lines = ["Success rate (%), final step, mean ± sample std over seeds", "",
-             "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
-    previous = None
-    for _, row in table.iterrows():
-        cells = [row["block"] if row["block"] != previous else "", row["row"], str(row["seeds"]),
-                 str(row["episodes"])]
-        cells += [format_cell(row[name], row[f"{name}_std"]) for name in [*tasks, AVERAGE]]
-        lines.append("| " + " | ".join(cells) + " |")
-        previous = row["block"]
-    return "\n".join(lines)
-
-
-def sweep_deltas(planned: list[PlannedRun]) -> list[tuple[str, str, pd.DataFrame]]:
-    """(block, method, paired table) for every non-greedy run of a block that has a greedy run with episodes."""
-    from simpler_scale.compare import CompareError, load_run, paired_table
-
-    deltas = []
-    for block in dict.fromkeys(p.block for p in planned):
-        runs = [p for p in planned if p.block == block]
-        greedy = next((p for p in runs if p.method == GREEDY), None)
-        if greedy is None:
-            continue
-        try:
-            baseline = load_run(greedy.job.run_dir)
-        except CompareError:
-            continue
-        for run in runs:
-            if run is greedy:
-                continue
-            try:
-                table, _, _ = paired_table(baseline, load_run(run.job.run_dir))
-            except CompareError:
-                continue
-            deltas.append((block, run.method, table))
-    return deltas
-
-
-def deltas_markdown(deltas: list[tuple[str, str, pd.DataFrame]]) -> str:
-    from simpler_scale.compare import differences_markdown
-
-    sections = ["Each method against its block's greedy run, paired by (task, episode_id, seed); differences in "
-                "percentage points with Newcombe's paired 95 % CI (as `python -m simpler_scale.compare`)."]
-    for block, method, table in deltas:
-        sections += ["", f"## {block}: {method} − greedy", "", differences_markdown(table)]
-    if not deltas:
-        sections += ["", "(no block has both a greedy run and another method with finished episodes)"]
-    return "\n".join(sections)
-
-
-def plot_table(planned: list[PlannedRun], path: Path) -> None:
-    """Grouped bars per block: each run's success rate per task and over all its episodes, Wilson 95 % CIs."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from simpler_scale.compare import success_rates
-    from simpler_scale.results.summary import AVERAGE, ordered_tasks
-
-    frames = {id(p): p.job.store.frame() for p in planned}
-    blocks = [b for b in dict.fromkeys(p.block for p in planned) if any(len(frames[id(p)]) for p in planned
-                                                                         if p.block == b)]
-    figure, axes = plt.subplots(len(blocks) or 1, 1, figsize=(8, 3.6 * max(len(blocks), 1)), squeeze=False)
-    for axis, block in zip(axes[:, 0], blocks, strict=False):
-        runs = sorted((p for p in planned if p.block == block and len(frames[id(p)])),
-                      key=lambda p: p.method != GREEDY)
-        tasks = ordered_tasks(pd.concat([frames[id(p)]["task"] for p in runs]).unique())
-        labels, width = [*tasks, AVERAGE], 0.8 / len(runs)
-        for index, run in enumerate(runs):
-            frame = frames[id(run)]
-            rates, errors = success_rates([frame["success"] if label == AVERAGE
-                                           else frame.loc[frame["task"] == label, "success"] for label in labels])
-            positions = [t + (index - (len(runs) - 1) / 2) * width for t in range(len(labels))]
-            axis.bar(positions, rates, width, yerr=errors, capsize=3, color=f"C{index}",
-                     label=run.method if run.method == GREEDY else f"+ {run.method}")
-        axis.set_xticks(range(len(labels)), labels)
-        axis.set_ylim(0, 100)
-        axis.set_ylabel("success (%), Wilson 95 % CI")
-        axis.set_title(block)
-        axis.legend(fontsize=8, ncol=min(len(runs), 6))
-    figure.tight_layout()
-    figure.savefig(path, dpi=120)
-    plt.close(figure)
-
-
-def write_outputs(planned: list[PlannedRun], out: Path) -> str:
-    """Each run folder's own tables, then the sweep's table.md/.csv, deltas.md and table.png; returns table.md."""
-    for run in planned:
-        if run.job.store.path.exists():
-            write_tables(run.job.store)
-    table = sweep_table(planned)
-    markdown = table_markdown(table) if len(table) else "(no finished episodes yet)"
-    (out / TABLE_MARKDOWN).write_text(markdown + "\n")
-    table.to_csv(out / TABLE_CSV, index=False)
-    (out / DELTAS_MARKDOWN).write_text(deltas_markdown(sweep_deltas(planned)) + "\n")
-    plot_table(planned, out / TABLE_PNG)
-    return markdown
-
-
-# --- Command line ------------------------------------------------------------------------------------------------
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
@@ -190,6 +58,14 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 def main(argv: list[str] | None = None) -> int:
     args = parse_args(argv)
     return run_command(lambda: _sweep(args))
+
+
+def write_outputs(planned: list[PlannedRun], out: Path) -> str:
+    """Each run folder's own tables, then the sweep's table.md/.csv, deltas.md and table.png; returns table.md."""
+    for run in planned:
+        if run.job.store.path.exists():
+            write_tables(run.job.store)
+    return write_sweep_outputs([(run.block, run.method, run.job.run_dir) for run in planned], out)
 
 
 def _sweep(args: argparse.Namespace) -> int:

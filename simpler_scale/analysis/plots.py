@@ -55,7 +55,7 @@ def saved_figure(path: Path, rows: int = 1, columns: int = 1, *, figsize: tuple[
     import matplotlib  # deferred: a heavy dependency, needed only when a figure is written
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # after choosing the headless backend
 
     figure, axes = plt.subplots(rows, columns, figsize=figsize, squeeze=False)
     try:

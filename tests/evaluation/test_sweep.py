@@ -17,7 +17,8 @@ import pytest
 import yaml
 
 from simpler_scale import sweep
-from simpler_scale.compare import load_run, paired_table
+from simpler_scale.analysis.paired import paired_table
+from simpler_scale.analysis.runs import load_run
 from simpler_scale.evaluation import grid
 from simpler_scale.evaluation.cli import claim_folders, take_folders
 from simpler_scale.evaluation.executors.queue import plan_work, replica_key, take_next
