@@ -1,4 +1,4 @@
-"""B episodes of one task stepped in lock-step behind one interface (the batched runner's env side).
+"""B episodes of one task stepped in lock-step behind one interface (the evaluation worker's env side).
 
 Every Bridge episode runs to the task's step limit, so the episodes of a batch start and end together.
 ``make_batched_env`` picks the implementation:

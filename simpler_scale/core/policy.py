@@ -1,6 +1,6 @@
 """The interfaces policy adapters offer (structural: adapters need not inherit anything).
 
-``Policy`` is what the runner drives, episode by episode; every adapter has it, the scripted expert included.
+``Policy`` is what the evaluation worker drives, episode by episode; every adapter has it, the scripted expert included.
 ``ChunkPolicy`` adds what the decoding methods and the benchmarks drive in a model-backed backbone: one batched
 model call that predicts action chunks, and its token loop.
 """

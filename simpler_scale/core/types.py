@@ -1,4 +1,4 @@
-"""The plain data that crosses the boundary between envs, policies and the runner.
+"""The plain data that crosses the boundary between envs, policies and the evaluation worker.
 
 Both ``envs`` and ``policies`` import these; neither imports the other.
 """

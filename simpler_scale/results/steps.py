@@ -15,7 +15,7 @@ dataset folder with one part file per episode, named by the episode key. The dri
 so every finished episode has its steps, and a redo after a crash overwrites the part of the same name: a resumed
 run has each step exactly once. A kill between the two writes leaves a part without a row; ``StepsStore``, opened by
 the driver at the start of a run, removes such parts and any temp file a kill left mid-write, and readers that join
-on the episode table (``simpler_scale.analyze``) ignore them. Temp files start with ``.``, which Parquet readers
+on the episode table (``simpler_scale.analysis.runs.load_run``) ignore them. Temp files start with ``.``, which Parquet readers
 skip, so ``pd.read_parquet(run / "steps.parquet")`` reads a valid table at any moment.
 """
 

@@ -4,21 +4,17 @@
 from __future__ import annotations
 
 import contextlib
-import math
 import os
 import signal
 import subprocess
 import sys
 from pathlib import Path
 
-import matplotlib.image
 import pandas as pd
 import pytest
 import yaml
 
 from simpler_scale import sweep
-from simpler_scale.analysis.paired import paired_table
-from simpler_scale.analysis.runs import load_run
 from simpler_scale.evaluation import grid
 from simpler_scale.evaluation.cli import claim_folders, take_folders
 from simpler_scale.evaluation.executors.queue import plan_work, replica_key, take_next
@@ -152,38 +148,23 @@ def test_one_queue_grouped_by_checkpoint_skips_finished_episodes(tmp_path):
     assert take_next(queue, jobs, None) is items[0]
 
 
-def test_table_deltas_and_png_from_run_folders(tmp_path):
+def test_the_sweep_writes_each_run_folders_tables_then_its_own(tmp_path):
+    """The table contents are tests/analysis/test_sweep_tables.py's; here the sweep's part: every run folder's own
+    tables first, then the sweep's files from the planned runs."""
     data = {**GOOD, "tasks": ["carrot", "spoon"], "episodes": "0:2", "seeds": [0, 1],
             "runs": [{"policy": "spatialvla", "checkpoint": "tiny", "methods": ["scale", "greedy"]}]}
     scale, greedy = plan(tmp_path, data)
-    # greedy: carrot succeeds on seed 0 only (rates 100 / 0 → 50 ± 70.7); spoon never.
-    # scale: carrot always, spoon episode 0 on both seeds (50 / 50).
     for seed in (0, 1):
         for episode_id in (0, 1):
             greedy.job.store.append(fake_row(greedy.job, "carrot", episode_id, seed, seed == 0))
-            greedy.job.store.append(fake_row(greedy.job, "spoon", episode_id, seed, False))
             scale.job.store.append(fake_row(scale.job, "carrot", episode_id, seed, True))
-            scale.job.store.append(fake_row(scale.job, "spoon", episode_id, seed, episode_id == 0))
-    markdown = sweep.write_outputs([scale, greedy], tmp_path / "out")
     out = tmp_path / "out"
+    markdown = sweep.write_outputs([scale, greedy], out)
     assert markdown == (out / "table.md").read_text().strip()
-    lines = markdown.splitlines()
-    assert lines[2] == "| model | method | seeds | episodes | spoon | carrot | average |"
-    assert lines[4] == "| spatialvla (tiny) | greedy | 2 | 8 | 0.0 ± 0.0 | 50.0 ± 70.7 | 25.0 ± 35.4 |"
-    assert lines[5] == "|  | + scale | 2 | 8 | 50.0 ± 0.0 | 100.0 ± 0.0 | 75.0 ± 0.0 |"
-    table = pd.read_csv(out / "table.csv")
-    assert list(table["row"]) == ["greedy", "+ scale"]
-    assert math.isclose(table.loc[0, "carrot_std"], 70.71, abs_tol=0.01)
-    deltas = (out / "deltas.md").read_text()
-    expected, _, _ = paired_table(load_run(greedy.job.run_dir), load_run(scale.job.run_dir))
-    assert list(expected["difference"]) == [50.0, 50.0, 50.0]  # spoon, carrot, all
-    assert "## spatialvla (tiny): scale − greedy" in deltas
-    for _, row in expected.iterrows():
-        assert f"| {row.task} | {row.pairs} | {row.baseline_rate:.1f} | {row.run_rate:.1f} | +50.0 | " \
-               f"[{row.ci_low:+.1f}, {row.ci_high:+.1f}] |" in deltas
-    image = matplotlib.image.imread(out / "table.png")
-    assert image.ndim == 3 and image.shape[0] > 100
-    assert (greedy.job.run_dir / "summary.md").exists() and (greedy.job.run_dir / "episodes.parquet").exists()
+    assert markdown.splitlines()[4] == "| spatialvla (tiny) | greedy | 2 | 4 | 50.0 ± 70.7 | 50.0 ± 70.7 |"
+    assert all((out / name).exists() for name in ("table.csv", "deltas.md", "table.png"))
+    for run in (greedy, scale):
+        assert (run.job.run_dir / "summary.md").exists() and (run.job.run_dir / "episodes.parquet").exists()
 
 
 @pytest.mark.sim
