@@ -21,6 +21,7 @@ from pathlib import Path
 
 from simpler_scale.analysis.calibration import FIGURES, analyze, key_numbers
 from simpler_scale.analysis.runs import AnalysisError
+from simpler_scale.evaluation.exits import EXIT_DONE, EXIT_USAGE, error_line
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -39,11 +40,11 @@ def main(argv: list[str] | None = None) -> int:
         analysis = analyze(args.run_dirs, args.out, resamples=args.bootstrap, seed=args.seed,
                            max_bins=args.bins, min_per_bin=args.min_per_bin)
     except AnalysisError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
+        print(error_line(error), file=sys.stderr)
+        return EXIT_USAGE
     print(key_numbers(analysis))
     print(f"wrote analysis.md, analysis.csv, {', '.join(FIGURES)} to {analysis.out}")
-    return 0
+    return EXIT_DONE
 
 
 if __name__ == "__main__":

@@ -20,6 +20,7 @@ from pathlib import Path
 
 from simpler_scale.analysis.paired import COMPARE_FILES, compare
 from simpler_scale.analysis.runs import AnalysisError
+from simpler_scale.evaluation.exits import EXIT_DONE, EXIT_USAGE, error_line
 from simpler_scale.results.folder import FolderError
 
 
@@ -32,13 +33,13 @@ def main(argv: list[str] | None = None) -> int:
     try:
         report = compare(args.run_dirs, args.out, warn=lambda message: print(f"warning: {message}", file=sys.stderr))
     except (AnalysisError, FolderError) as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 2
+        print(error_line(error), file=sys.stderr)
+        return EXIT_USAGE
     print(report)
     out = args.out if args.out is not None else args.run_dirs[0] / "compare"
     markdown, csv, png = (out / name for name in COMPARE_FILES)
     print(f"wrote {markdown}, {csv} and {png}", file=sys.stderr)
-    return 0
+    return EXIT_DONE
 
 
 if __name__ == "__main__":

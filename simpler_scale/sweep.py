@@ -21,8 +21,9 @@ import sys
 from pathlib import Path
 
 from simpler_scale.analysis.sweep_tables import DELTAS_MARKDOWN, TABLE_MARKDOWN, TABLE_PNG, write_sweep_outputs
-from simpler_scale.evaluation.cli import EXIT_DONE, ClaimedRuns, UsageError, run_command
+from simpler_scale.evaluation.cli import ClaimedRuns, UsageError, run_command
 from simpler_scale.evaluation.executors.queue import RunJob
+from simpler_scale.evaluation.exits import EXIT_DONE
 from simpler_scale.evaluation.grid import PlannedRun, SweepFile, load_sweep, plan_runs
 from simpler_scale.evaluation.run_folder import RUN_LOG
 from simpler_scale.results.summary import write_tables

@@ -1,9 +1,7 @@
 """How an evaluation command (``run``, ``sweep``) ends, and how it takes, claims and plays its run folders.
 
-Exit codes: 0 done; 1 a failure that kept the finished episodes (a dead env worker, an episode whose worker died
-more often than the retry bound allows); 2 a user mistake, reported as one line ``error: ...`` and never a
-traceback; 130 interrupted (Ctrl-C); 143 terminated (SIGTERM, what schedulers send). Every way out keeps the
-finished episodes, and a re-run of the same command resumes.
+Exit codes as ``evaluation.exits``; every way out keeps the finished episodes, and a re-run of the same command
+resumes.
 """
 
 from __future__ import annotations
@@ -27,14 +25,12 @@ from simpler_scale.evaluation.config import ConfigError
 from simpler_scale.evaluation.executors import ExecutorError, execute_jobs
 from simpler_scale.evaluation.executors.local import WorkerHolder
 from simpler_scale.evaluation.executors.queue import RunJob, plan_work
+from simpler_scale.evaluation.exits import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_TERMINATED, EXIT_USAGE, error_line
 from simpler_scale.evaluation.grid import SweepError
 from simpler_scale.evaluation.run_folder import RunLock, check_compatible, claim, covered_plan
 from simpler_scale.results.folder import FolderError, prepare_folder
 
 log = logging.getLogger("simpler_scale")
-
-EXIT_DONE, EXIT_FAILED, EXIT_USAGE, EXIT_INTERRUPTED, EXIT_TERMINATED = 0, 1, 2, 130, 143
-
 
 class UsageError(Exception):
     """A mistake in the command line: reported in one message, exit code 2."""
@@ -50,11 +46,6 @@ USER_ERRORS = (UsageError, ConfigError, MethodError, FolderError, CheckpointErro
 
 FAILURES = (ExecutorError, EnvWorkerError)
 """A run that could not finish though its input is right: exit code 1, the finished episodes are kept."""
-
-
-def error_line(error: BaseException) -> str:
-    """``error: <message>`` on one line (the message's line breaks and runs of spaces collapsed)."""
-    return f"error: {' '.join(str(error).split())}"
 
 
 def _raise_terminated(signum, _frame) -> None:
