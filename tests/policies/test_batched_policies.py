@@ -68,16 +68,10 @@ def images(first: np.ndarray) -> list[np.ndarray]:
     return [first, rng.integers(0, 256, first.shape, dtype=np.uint8), np.ascontiguousarray(first[::-1])]
 
 
-@pytest.mark.parametrize("name", ["spatialvla-tiny-a", "spatialvla-tiny-zoe"])
-def test_spatialvla_batched_logits_equal_unbatched(name):
-    folder = shared_path("fixtures", name)
-    policy = load_spatialvla(folder)
-    frames = images(np.asarray(Image.open(folder / "input_image.png").convert("RGB")))
-    instructions = ["put carrot on plate", "put the spoon on the towel", "stack the green block on the yellow block"]
-    assert len({len(policy.processor.prompt_ids(t).reshape(-1)) for t in instructions}) == 3
-    observations = [observed(*sample) for sample in zip(frames, instructions, strict=True)]
+def assert_batched_call_equals_single_calls(policy, observations) -> None:
+    """One batched token loop under per-sample γ gives each sample the ids and logits of its own call."""
     attention = AttentionTemperature(policy.vision_attention_modules())
-    choose, rows = recorder(3)
+    choose, rows = recorder(len(observations))
     with attention.applied(GAMMAS):
         ids = policy.token_loop(observations)(choose)
     singles = []
@@ -86,6 +80,17 @@ def test_spatialvla_batched_logits_equal_unbatched(name):
         with attention.applied(gamma):
             singles.append((policy.token_loop([observation])(one_episode(single))[0], single_rows))
     assert_samples_match(ids, rows, singles)
+
+
+@pytest.mark.parametrize("name", ["spatialvla-tiny-a", "spatialvla-tiny-zoe"])
+def test_spatialvla_batched_logits_equal_unbatched(name):
+    folder = shared_path("fixtures", name)
+    policy = load_spatialvla(folder)
+    frames = images(np.asarray(Image.open(folder / "input_image.png").convert("RGB")))
+    instructions = ["put carrot on plate", "put the spoon on the towel", "stack the green block on the yellow block"]
+    assert len({len(policy.processor.prompt_ids(t).reshape(-1)) for t in instructions}) == 3
+    observations = [observed(*sample) for sample in zip(frames, instructions, strict=True)]
+    assert_batched_call_equals_single_calls(policy, observations)
 
 
 def test_pi0fast_batched_logits_equal_unbatched():
@@ -98,16 +103,7 @@ def test_pi0fast_batched_logits_equal_unbatched():
               np.array(reference[0]["state_raw"], np.float32) * 0.5]
     observations = [observed(*sample) for sample in zip(frames, instructions, states, strict=True)]
     assert len({sum(policy.prepare(o).prompt_mask) for o in observations}) > 1  # prompts of different lengths
-    attention = AttentionTemperature(policy.vision_attention_modules())
-    choose, rows = recorder(3)
-    with attention.applied(GAMMAS):
-        ids = policy.token_loop(observations)(choose)
-    singles = []
-    for observation, gamma in zip(observations, GAMMAS, strict=True):
-        single, single_rows = single_recorder()
-        with attention.applied(gamma):
-            singles.append((policy.token_loop([observation])(one_episode(single))[0], single_rows))
-    assert_samples_match(ids, rows, singles)
+    assert_batched_call_equals_single_calls(policy, observations)
 
 
 def test_pi0fast_queues_and_traces_are_per_episode():
