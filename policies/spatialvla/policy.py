@@ -86,7 +86,7 @@ class SpatialVLAPolicy(ChunkPolicyBase):
             with torch.inference_mode():
                 logits, state = self.model.prefill(prompts, self.model.image_features(pixels, intrinsic))
                 for position in range(positions):
-                    ids.append(choose([position] * batch, logits.float().cpu(), [slice_for(position)] * batch))
+                    ids.append(choose([position] * batch, logits.float(), [slice_for(position)] * batch))
                     if position + 1 < positions:
                         logits = self.model.decode_step(ids[-1], state)
             return [list(sample) for sample in zip(*ids, strict=True)]

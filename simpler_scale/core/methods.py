@@ -208,7 +208,9 @@ class MethodBatch:
                 if vocab is not None:
                     groups.setdefault(id(vocab), (vocab, []))[1].append(row)
             for vocab, rows in groups.values():
-                restricted = vocab.restrict(logits if len(rows) == len(logits) else logits[rows])
+                # On the host whatever device the model ran on: the methods' generators are CPU generators (torch
+                # refuses a CPU generator for CUDA logits), and CPU arithmetic makes the draws equal on every device.
+                restricted = vocab.restrict(logits if len(rows) == len(logits) else logits[rows]).cpu()
                 active = [method.is_active(positions[row]) for row in rows]
                 taus: list[float | None] = [None] * len(rows)
                 drawn = [i for i, a in enumerate(active) if a] if sample else []
