@@ -184,6 +184,16 @@ def _row(values, index: int) -> np.ndarray:
     return array[index] if array.ndim > 1 else array
 
 
+def backend_problem(sim_backend: str, render_backend: str) -> str | None:
+    """Why this pair of backends cannot run, or None. ManiSkill's GPU sim hands its poses to the renderer as CUDA
+    memory (``RenderSystemGroup.set_cuda_poses``), which the CPU renderer cannot take; it is refused rather than
+    rendered on the GPU silently, so the configuration records what ran."""
+    if sim_backend != "cpu" and render_backend == "cpu":
+        return (f"env.sim_backend = {sim_backend!r} needs a GPU renderer, but env.render_backend = 'cpu' (ManiSkill's "
+                f"GPU sim shares its poses with the renderer through CUDA): set env.render_backend=gpu")
+    return None
+
+
 def make_env(task: Task | str, sim_backend: str = "cpu", render_backend: str = "cpu",
              allow_download: bool = True, num_envs: int = 1) -> BridgeEnv:
     """Builds the ManiSkill3 env for ``task`` (GPU backends optional, the CPU path is the default). ``num_envs`` > 1
@@ -192,6 +202,9 @@ def make_env(task: Task | str, sim_backend: str = "cpu", render_backend: str = "
     for name, backend in (("sim_backend", sim_backend), ("render_backend", render_backend)):
         if backend not in BACKENDS:
             raise ValueError(f"{name} must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    problem = backend_problem(sim_backend, render_backend)
+    if problem:
+        raise ValueError(problem)
     asset_dir = maniskill_assets(allow_download=allow_download)
     # gymnasium and ManiSkill load after MS_ASSET_DIR is set: ManiSkill fixes its asset folder on first import
     import gymnasium as gym

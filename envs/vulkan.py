@@ -35,9 +35,17 @@ def install_hint(codename: str | None) -> str:
     return "apt-get install mesa-vulkan-drivers libvulkan1  (Mesa >= 23 lavapipe; a GPU machine needs its Vulkan driver)"
 
 
+_CUDA_MARKER = "cuda"
+"""SAPIEN's CUDA-interop failures (e.g. "Vulkan Device is not visible to CUDA. You probably need to unset the
+CUDA_VISIBLE_DEVICES variable…") mention Vulkan too, but installing Mesa cannot fix them and SAPIEN's own advice is
+right: they pass through unchanged."""
+
+
 def is_render_device_failure(error: BaseException) -> bool:
+    """Whether ``error`` is SAPIEN finding no usable Vulkan device (software Vulkan would fix it)."""
     message = str(error).lower()
-    return isinstance(error, RuntimeError) and any(pattern in message for pattern in _SAPIEN_RENDER_FAILURES)
+    return (isinstance(error, RuntimeError) and _CUDA_MARKER not in message
+            and any(pattern in message for pattern in _SAPIEN_RENDER_FAILURES))
 
 
 @contextlib.contextmanager

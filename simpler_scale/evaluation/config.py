@@ -22,6 +22,7 @@ import torch
 import yaml
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from envs.bridge import backend_problem
 from envs.tasks import TASKS, get_task, parse_episodes
 from simpler_scale.core.methods import DecodingMethod, MethodError, build_method, method_class, method_parameters
 
@@ -382,13 +383,26 @@ def build_config(policy: str | None, config_file: str | Path | None = None, over
     if config["policy"] == "scripted" and config["method"] != "greedy":
         raise ConfigError("the scripted expert takes no decoding method: use --method greedy (the default)")
     _check_cuda(config)
+    problem = backend_problem(**config["env"])
+    if problem:
+        raise ConfigError(problem)
     build_run_method(config, config["method"])
     return config
 
 
-def _check_cuda(config: dict[str, Any]) -> None:
+def gpu_needs(config: Mapping[str, Any]) -> list[str]:
+    """The settings of ``config`` that put work on a GPU (``key = value``): a CUDA device, any non-CPU env backend
+    (the GPU sim, and the GPU renderer, which draws through the NVIDIA driver's Vulkan on the CPU sim too)."""
     needs = [f"device = {config['device']!r}"] if str(config["device"]).startswith("cuda") else []
-    needs += [f"env.{key} = {value!r}" for key, value in config["env"].items() if value != "cpu"]
+    return needs + [f"env.{key} = {value!r}" for key, value in config["env"].items() if value != "cpu"]
+
+
+def _check_cuda(config: dict[str, Any]) -> None:
+    """CUDA where the config needs it, on this machine; a Ray run's GPUs are the cluster's, checked once Ray is up
+    (``executors.ray``), so a GPU-less head node may drive GPU workers."""
+    if config["executor"] == "ray":
+        return
+    needs = gpu_needs(config)
     if not needs:
         return
     if not torch.cuda.is_available():
