@@ -28,7 +28,7 @@ def test_the_refusal_is_exit_2_on_one_line_and_claims_nothing(tmp_path, capsys):
 
 
 def test_make_env_refuses_the_pair_before_importing_maniskill():
-    with pytest.raises(ValueError, match="env.render_backend = 'cpu'"):
+    with pytest.raises(ValueError, match=r"env\.render_backend = 'cpu'"):
         make_env("carrot", sim_backend="gpu", render_backend="cpu")
 
 
