@@ -11,6 +11,7 @@ import logging
 
 from tqdm.contrib.logging import logging_redirect_tqdm
 
+from simpler_scale.evaluation.config import ConfigError, gpu_needs
 from simpler_scale.evaluation.executors.local import WorkerHolder, run_in_process
 from simpler_scale.evaluation.executors.queue import Progress, RunJob, plan_work
 
@@ -19,6 +20,10 @@ log = logging.getLogger("simpler_scale")
 
 class ExecutorError(RuntimeError):
     """An episode that could not be played (e.g. its worker died more often than the retry bound allows)."""
+
+
+class ClusterResourceError(ConfigError):
+    """A Ray cluster that lacks what the command asks of it (GPUs for ``--workers``): a user's mistake, exit code 2."""
 
 
 def execute_jobs(jobs: list[RunJob], *, executor: str = "local", workers: int = 1, batch_size: int = 1,
@@ -41,7 +46,9 @@ def execute_jobs(jobs: list[RunJob], *, executor: str = "local", workers: int = 
             if executor == "ray":
                 from simpler_scale.evaluation.executors.ray import RayExecutor  # deferred: imports Ray
 
-                gpus = int(any(str(job.config["device"]).startswith("cuda") for job in jobs))
+                # one GPU per worker when anything runs on one: the model, or the env's physics or renderer (an actor
+                # with num_gpus=0 sees every GPU and would open GPU 0, unscheduled)
+                gpus = int(any(gpu_needs(job.config) for job in jobs))
                 ray_executor = RayExecutor(workers=workers, batch_size=batch_size, address=ray_address,
                                            gpus_per_worker=gpus)
                 return ray_executor.run(jobs, items, bar)

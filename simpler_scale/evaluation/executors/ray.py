@@ -6,23 +6,39 @@ the driver, which alone appends rows to the run folders. An actor whose process 
 lost) is replaced and its item goes back to the front of the queue, at most ``max_retries`` times per item; then the
 run stops with an error naming the episodes. Without an address a local Ray cluster is started for the run and shut
 down after it; with one, the run joins that cluster and leaves it running.
+
+GPU work asks one GPU per actor; the cluster's GPUs are checked before any actor starts (an actor Ray cannot place
+is never scheduled, and waiting for it would never end), and every wait on an actor is bounded: its start by
+``SIMPLER_RAY_START_TIMEOUT`` seconds, the time without any finished work item by ``SIMPLER_RAY_STALL_TIMEOUT``.
 """
 
 from __future__ import annotations
 
+import copy
 import logging
 import os
 from collections import Counter
 from dataclasses import dataclass
 
 import ray
-from ray.exceptions import RayActorError, RayTaskError
+from ray.exceptions import GetTimeoutError, RayActorError, RayTaskError
 
-from simpler_scale.evaluation.executors import ExecutorError
+from simpler_scale.evaluation.executors import ClusterResourceError, ExecutorError
 from simpler_scale.evaluation.executors.local import WorkerHolder
 from simpler_scale.evaluation.executors.queue import Progress, RunJob, WorkItem, replica_key, take_next
 
 log = logging.getLogger("simpler_scale")
+
+START_TIMEOUT_S = float(os.environ.get("SIMPLER_RAY_START_TIMEOUT", 300))
+"""How long an actor may take to be scheduled and start its process."""
+STALL_TIMEOUT_S = float(os.environ.get("SIMPLER_RAY_STALL_TIMEOUT", 6 * 3600))
+"""How long the run waits without any work item finishing (a full-size model on CPUs takes hours per batch)."""
+
+
+def actor_device(device: str) -> str:
+    """The device inside a Ray actor: Ray shows the actor only its own GPU (``CUDA_VISIBLE_DEVICES``), which torch
+    then calls ``cuda:0``, so any ``cuda:N`` of the command is that GPU (``cuda:1`` would be an invalid ordinal)."""
+    return "cuda" if device.startswith("cuda") and ray.get_gpu_ids() else device
 
 
 class EpisodeActor:
@@ -35,7 +51,9 @@ class EpisodeActor:
         return os.getpid()
 
     def play(self, job: RunJob, specs: tuple) -> list:
-        return self.holder.play(job, specs)
+        here = copy.copy(job)  # the device is not a decisive setting: the rows and the hash stay the same
+        here.config = {**job.config, "device": actor_device(job.config["device"])}
+        return self.holder.play(here, specs)
 
 
 @dataclass
@@ -47,9 +65,10 @@ class _Slot:
 
 class RayExecutor:
     def __init__(self, *, workers: int, batch_size: int, address: str | None = None, gpus_per_worker: int = 0,
-                 max_retries: int = 2):
+                 max_retries: int = 2, start_timeout: float = START_TIMEOUT_S, stall_timeout: float = STALL_TIMEOUT_S):
         self.workers, self.batch_size, self.address = workers, batch_size, address
         self.gpus_per_worker, self.max_retries = gpus_per_worker, max_retries
+        self.start_timeout, self.stall_timeout = start_timeout, stall_timeout
         self.slots: list[_Slot] = []
         self.restarts = 0  # actors replaced after their process died
 
@@ -68,6 +87,7 @@ class RayExecutor:
             else:
                 ray.init(address=self.address, log_to_driver=False, logging_level=logging.WARNING)
         try:
+            self.check_cluster()
             self.slots = [self._start_actor() for _ in range(min(self.workers, len(items)))]
             log.info("ray: %d worker(s), pids %s", len(self.slots), ", ".join(map(str, self.worker_pids())))
             return self._drive(jobs, list(items), progress)
@@ -78,10 +98,34 @@ class RayExecutor:
             if started_here:
                 ray.shutdown()
 
+    def check_cluster(self) -> None:
+        """Refuses a cluster with fewer GPUs than ``workers`` GPU actors need (an autoscaling cluster reports only the
+        nodes it has now)."""
+        need, have = self.workers * self.gpus_per_worker, ray.cluster_resources().get("GPU", 0)
+        if need > have:
+            raise ClusterResourceError(
+                f"--workers {self.workers} with GPU work (the device or an env backend) needs {need:g} GPU(s), one per "
+                f"worker; the Ray cluster has {have:g}: use --workers {int(have)} or fewer" if have else
+                "GPU work (the device or an env backend) needs a GPU per worker; the Ray cluster has none")
+
     def _start_actor(self) -> _Slot:
         actor = ray.remote(num_cpus=1, num_gpus=self.gpus_per_worker, max_restarts=0)(EpisodeActor).remote(
             self.batch_size)
-        return _Slot(actor, ray.get(actor.pid.remote()))
+        try:
+            return _Slot(actor, ray.get(actor.pid.remote(), timeout=self.start_timeout))
+        except GetTimeoutError:
+            ray.kill(actor)
+            raise ExecutorError(f"a Ray worker (1 CPU, {self.gpus_per_worker} GPU) did not start within "
+                                f"{self.start_timeout:g} s (SIMPLER_RAY_START_TIMEOUT); the cluster has free "
+                                f"{ray.available_resources()}") from None
+
+    def _next_finished(self, running: dict, jobs: list[RunJob]) -> ray.ObjectRef:
+        ready, _ = ray.wait(list(running), num_returns=1, timeout=self.stall_timeout)
+        if not ready:
+            playing = "; ".join(item.describe(jobs) for _, item in running.values())
+            raise ExecutorError(f"no work item finished in {self.stall_timeout:g} s (SIMPLER_RAY_STALL_TIMEOUT) on "
+                                f"{len(running)} worker(s), playing {playing}")
+        return ready[0]
 
     def _drive(self, jobs: list[RunJob], queue: list[WorkItem], progress: Progress) -> int:
         running: dict[ray.ObjectRef, tuple[_Slot, WorkItem]] = {}
@@ -94,7 +138,7 @@ class RayExecutor:
                 item = take_next(queue, jobs, slot.loaded)
                 slot.loaded = replica_key(jobs[item.job].config)
                 running[slot.actor.play.remote(jobs[item.job], item.specs)] = (slot, item)
-            [ready], _ = ray.wait(list(running), num_returns=1)
+            ready = self._next_finished(running, jobs)
             slot, item = running.pop(ready)
             try:
                 results = ray.get(ready)
