@@ -22,6 +22,7 @@ import torch
 
 from envs.bridge import BridgeEnv, StepInfo, make_env
 from envs.frames import axis_angle_to_controller_euler
+from envs.gpu_sim import fixed_settle, on_target, world_half_extents
 from envs.tasks import Task, get_task
 from simpler_scale.core.types import Observation
 
@@ -182,13 +183,17 @@ class ProcessEnvs:
 
 class ManiSkillBatchedEnv:
     """ManiSkill's own ``num_envs=size`` Bridge env on the GPU sim, one episode id per sub-env (as SimplerEnv's
-    ManiSkill3 evaluation batches). CPU and GPU physics differ slightly, so its rows are not those of the CPU sim.
-    Idle sub-envs (a last batch smaller than ``size``) replay the first episode and get zero actions."""
+    ManiSkill3 evaluation batches). CPU and GPU physics differ (the GPU's IK takes one Levenberg–Marquardt step per
+    action), so its rows are another benchmark than the CPU sim's. Each sub-env starts and is judged as if alone: the
+    settle after a reset is fixed and success uses its own bounding boxes (``envs.gpu_sim``). Idle sub-envs (a last
+    batch smaller than ``size``) replay the first episode and get zero actions."""
 
     def __init__(self, task: Task, size: int, **settings):
         self.task = task
         self._size = size
         self.env = make_env(task, **settings, num_envs=size)
+        maniskill = self.env.unwrapped
+        maniskill._settle = fixed_settle(maniskill._settle)  # _initialize_episode calls it through the instance
         self._count = 0
         self._sim_seconds = 0.0
 
@@ -197,7 +202,6 @@ class ManiSkillBatchedEnv:
         return self._size
 
     def reset(self, episodes: Sequence[tuple[int, int]]) -> list[Observation]:
-
         _check_count(len(episodes), self.size)
         padded = [*episodes, *[episodes[0]] * (self.size - len(episodes))]
         for episode_id, _ in padded:
@@ -210,20 +214,33 @@ class ManiSkillBatchedEnv:
                                 options={"episode_id": torch.tensor([int(e) for e, _ in padded])})
         self._count, env.steps_taken = len(episodes), 0
         self._episodes = list(episodes)
-        instructions = env.unwrapped.get_language_instruction()
-        observations = [self._observation(raw, i, instructions[i]) for i in range(self._count)]
+        self._instructions = env.unwrapped.get_language_instruction()
+        env.read_extents()
+        maniskill = env.unwrapped  # no physics step since ManiSkill rotated its boxes: the same orientations
+        self._half_boxes = [world_half_extents(maniskill.episode_model_bbox_sizes[name], maniskill.objs[name].pose.q)
+                            for name in (maniskill.source_obj_name, maniskill.target_obj_name)]
+        observations = self._observations(env.host_state(raw, count=self._count))
         self._sim_seconds = time.perf_counter() - started
-        self._instructions = instructions
         return observations
 
-    def _observation(self, raw: dict, index: int, instruction: str) -> Observation:
+    def _observations(self, host: dict) -> list[Observation]:
+        env, observations = self.env, []
+        for index in range(self._count):
+            env.episode_id, env.seed = self._episodes[index]
+            env.instruction = self._instructions[index]
+            observations.append(env._observation(host, index))
+        return observations
+
+    def _judge_per_sub_env(self, info: dict) -> None:
+        """Replaces ManiSkill's ``src_on_target`` / ``success`` (judged with sub-env 0's boxes) by each sub-env's."""
         env = self.env
-        env.episode_id, env.seed = self._episodes[index]
-        env.instruction = instruction
-        return env._observation(raw, index)
+        forces = (env.unwrapped.scene.get_pairwise_contact_forces(env._source, env._target)
+                  if self.task.needs_contact else None)
+        judged = on_target(env._source.pose.p, env._target.pose.p, *self._half_boxes,
+                           z_tolerance=self.task.z_tolerance, contact_forces=forces)
+        info["src_on_target"] = info["success"] = judged
 
     def step(self, actions: np.ndarray) -> tuple[list[Observation], list[StepInfo]]:
-
         env = self.env
         if env.steps_taken >= self.task.max_steps:
             raise RuntimeError(f"the batch already ran its {self.task.max_steps} steps; call reset()")
@@ -235,9 +252,11 @@ class ManiSkillBatchedEnv:
         started = time.perf_counter()
         raw, _, _, _, info = env._env.step(torch.as_tensor(controller, dtype=torch.float32))
         env.steps_taken += 1
-        observations = [self._observation(raw, i, self._instructions[i]) for i in range(self._count)]
+        self._judge_per_sub_env(info)
+        host = env.host_state(raw, info, count=self._count)
+        observations = self._observations(host)
         self._sim_seconds += time.perf_counter() - started
-        return observations, [env._step_info(info, i) for i in range(self._count)]
+        return observations, [env._step_info(host, i) for i in range(self._count)]
 
     def sim_seconds(self) -> list[float]:
         """The batch's wall time, shared equally by its episodes."""

@@ -27,6 +27,8 @@ CONTROL_MODE = "arm_pd_ee_target_delta_pose_align2_gripper_pd_joint_pos"
 OBS_MODE = "rgb+segmentation"  # the only mode the Bridge envs support; the segmentation drives the green screen
 CAMERA = "3rd_view_camera"
 BACKENDS = ("cpu", "gpu", "cuda")
+FLAGS = ("success", "src_on_target", "is_src_obj_grasped", "consecutive_grasp")
+"""ManiSkill's ``info`` flags a ``StepInfo`` reports."""
 
 
 @dataclass(frozen=True)
@@ -91,7 +93,8 @@ class BridgeEnv:
         raw, _ = self._env.reset(seed=int(seed), options={"episode_id": torch.tensor([int(episode_id)])})
         self.episode_id, self.seed, self.steps_taken = int(episode_id), int(seed), 0
         self.instruction = self.unwrapped.get_language_instruction()[0]
-        observation = self._observation(raw)
+        self.read_extents()
+        observation = self._observation(self.host_state(raw))
         self.sim_seconds = time.perf_counter() - started
         return observation
 
@@ -127,9 +130,10 @@ class BridgeEnv:
         started = time.perf_counter()
         raw, _, _, _, info = self._env.step(controller_action.astype(np.float32))
         self.steps_taken += 1
-        observation = self._observation(raw)
+        host = self.host_state(raw, info)
+        observation = self._observation(host)
         self.sim_seconds += time.perf_counter() - started
-        return observation, self._step_info(info)
+        return observation, self._step_info(host)
 
     def close(self) -> None:
         self._env.close()
@@ -140,47 +144,60 @@ class BridgeEnv:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def _step_info(self, info: dict, index: int = 0) -> StepInfo:
-        """Sub-env ``index``'s flags (0 for the CPU backend's single env; ``envs.batched`` reads the others)."""
-
-        def flag(key: str) -> bool:
-            return bool(info[key].reshape(-1)[index].item())
-
-        return StepInfo(success=flag("success"), src_on_target=flag("src_on_target"),
-                        is_src_obj_grasped=flag("is_src_obj_grasped"), consecutive_grasp=flag("consecutive_grasp"),
-                        grasping=bool(self.unwrapped.consecutive_grasp.reshape(-1)[index].item() > 0),
-                        elapsed_steps=self.steps_taken)
-
-    def _observation(self, raw: dict, index: int = 0) -> Observation:
+    def read_extents(self) -> None:
+        """The episode's model box sizes, on the host once per reset (ManiSkill may keep them unbatched, (3,))."""
         env = self.unwrapped
-        base = _pose7(env.agent.robot.pose, index)
-        ee_pose = pose_in_frame(base, _pose7(self._arm.ee_pose, index))
-        qpos = env.agent.robot.get_qpos()[index, self._fingers].cpu().numpy().astype(np.float64)
-        opening = gripper_opening(qpos, self._finger_lower, self._finger_upper)
-        image = raw["sensor_data"][CAMERA]["rgb"][index].cpu().numpy().astype(np.uint8)
+        self._extents = {role: env.episode_model_bbox_sizes[name].cpu().numpy().astype(np.float64)
+                         for role, name in (("source", env.source_obj_name), ("target", env.target_obj_name))}
+
+    def host_state(self, raw: dict, info: dict | None = None, count: int = 1) -> dict[str, np.ndarray]:
+        """The first ``count`` sub-envs' observation (and ``info``) tensors on the host, copied once per step for the
+        whole batch (then indexed per sub-env: on the GPU sim, one wait instead of ~14 per sub-env)."""
+        env = self.unwrapped
+        tensors = {"base": env.agent.robot.pose.raw_pose, "ee": self._arm.ee_pose.raw_pose,
+                   "qpos": env.agent.robot.get_qpos()[:, self._fingers], "rgb": raw["sensor_data"][CAMERA]["rgb"],
+                   "source": self._source.pose.raw_pose, "target": self._target.pose.raw_pose,
+                   "ee_target": raw["agent"]["controller"]["arm"]["target_pose"]}
+        if info is not None:
+            tensors |= {key: info[key].reshape(-1) for key in FLAGS}
+            tensors["grasping"] = env.consecutive_grasp.reshape(-1)
+        return to_host(tensors, count)
+
+    def _step_info(self, host: dict[str, np.ndarray], index: int = 0) -> StepInfo:
+        """Sub-env ``index``'s flags from ``host_state`` (0 for the CPU backend's single env)."""
+        flags = {key: bool(host[key][index]) for key in FLAGS}
+        return StepInfo(**flags, grasping=bool(host["grasping"][index] > 0), elapsed_steps=self.steps_taken)
+
+    def _observation(self, host: dict[str, np.ndarray], index: int = 0) -> Observation:
+        """Sub-env ``index``'s observation from ``host_state``."""
+        base = host["base"][index].astype(np.float64)
+        ee_pose = pose_in_frame(base, host["ee"][index].astype(np.float64))
+        opening = gripper_opening(host["qpos"][index].astype(np.float64), self._finger_lower, self._finger_upper)
         extras = {
             "task": self.task.name,
             "episode_id": self.episode_id,
             "seed": self.seed,
             "step": self.steps_taken,
-            "source_pose": pose_in_frame(base, _pose7(self._source.pose, index)),
-            "target_pose": pose_in_frame(base, _pose7(self._target.pose, index)),
-            "source_extents": _row(env.episode_model_bbox_sizes[env.source_obj_name], index),
-            "target_extents": _row(env.episode_model_bbox_sizes[env.target_obj_name], index),
-            "ee_target_pose": raw["agent"]["controller"]["arm"]["target_pose"][index].cpu().numpy().astype(np.float64),
+            "source_pose": pose_in_frame(base, host["source"][index].astype(np.float64)),
+            "target_pose": pose_in_frame(base, host["target"][index].astype(np.float64)),
+            "source_extents": _row(self._extents["source"], index),
+            "target_extents": _row(self._extents["target"], index),
+            "ee_target_pose": host["ee_target"][index].astype(np.float64),
         }
-        return Observation(image=image, instruction=self.instruction, ee_pose=ee_pose, gripper_opening=opening,
-                           state=bridge_state(ee_pose, opening), extras=extras)
+        return Observation(image=host["rgb"][index].astype(np.uint8), instruction=self.instruction, ee_pose=ee_pose,
+                           gripper_opening=opening, state=bridge_state(ee_pose, opening), extras=extras)
 
 
-def _pose7(pose, index: int = 0) -> np.ndarray:
-    """Sub-env ``index`` of a ManiSkill batched Pose → (7,) float64 [xyz, quat wxyz]."""
-    return pose.raw_pose[index].detach().cpu().numpy().astype(np.float64)
+def to_host(tensors: dict[str, torch.Tensor], count: int) -> dict[str, np.ndarray]:
+    """The first ``count`` rows of each tensor as numpy: asynchronous device→host copies, then one wait for all."""
+    copies = {key: value[:count].detach().to("cpu", non_blocking=True) for key, value in tensors.items()}
+    if any(value.device.type == "cuda" for value in tensors.values()):
+        torch.cuda.synchronize()
+    return {key: value.numpy() for key, value in copies.items()}
 
 
-def _row(values, index: int) -> np.ndarray:
-    """Sub-env ``index``'s row of a per-env tensor (the CPU backend's single env may store it unbatched)."""
-    array = values.cpu().numpy().astype(np.float64)
+def _row(array: np.ndarray, index: int) -> np.ndarray:
+    """Sub-env ``index``'s row of a per-env array (the CPU backend's single env may store it unbatched)."""
     return array[index] if array.ndim > 1 else array
 
 

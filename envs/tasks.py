@@ -27,16 +27,19 @@ class Task:
     instruction: str
     num_setups: int
     scene: str  # "flat_table" or "sink"
+    needs_contact: bool  # success needs the source completely on the target (a contact force), as ManiSkill's evaluate
+    z_tolerance: float  # ManiSkill's z_flag_required_offset (m)
 
 
 TASKS: dict[str, Task] = {
     task.name: task
     for task in (
-        Task("spoon", "PutSpoonOnTableClothInScene-v1", 60, "put the spoon on the towel", 24, "flat_table"),
-        Task("carrot", "PutCarrotOnPlateInScene-v1", 60, "put carrot on plate", 24, "flat_table"),
+        Task("spoon", "PutSpoonOnTableClothInScene-v1", 60, "put the spoon on the towel", 24, "flat_table", False, 0.02),
+        Task("carrot", "PutCarrotOnPlateInScene-v1", 60, "put carrot on plate", 24, "flat_table", True, 0.02),
         Task("cube", "StackGreenCubeOnYellowCubeBakedTexInScene-v1", 60, "stack the green block on the yellow block", 24,
-             "flat_table"),
-        Task("eggplant", "PutEggplantInBasketScene-v1", 120, "put eggplant into yellow basket", 64, "sink"),
+             "flat_table", True, 0.02),
+        Task("eggplant", "PutEggplantInBasketScene-v1", 120, "put eggplant into yellow basket", 64, "sink", False,
+             0.06),
     )
 }
 
