@@ -19,7 +19,7 @@ from pathlib import Path
 import pandas as pd
 
 from simpler_scale.analysis.plots import Bars, grouped_bars, saved_figure, success_bars
-from simpler_scale.analysis.runs import ALL_TASKS, Run, load_runs
+from simpler_scale.analysis.runs import ALL_TASKS, MIXED_SIMS_WARNING, Run, load_runs, mixed_sims
 from simpler_scale.analysis.stats import paired_difference_interval
 from simpler_scale.results.episodes import EPISODE_KEY, GROUP_COLUMNS
 from simpler_scale.results.folder import prepare_folder
@@ -115,17 +115,25 @@ def compare(run_dirs: Sequence[Path], out: Path | None = None,
     elif left_out:
         warnings.append(f"the runs cover different tasks; the tables and averages below use only the tasks every "
                         f"run has ({', '.join(tasks)}). Left out: {'; '.join(left_out)}")
+    labelled = mixed_sims(run.sim for run in runs)
+    if labelled:
+        warnings.append(MIXED_SIMS_WARNING)
     summaries = []
     for run in runs:
         summary = summarize(run.episodes[run.episodes["task"].isin(tasks)])
         summary.insert(0, "run", run.label)
+        if labelled:
+            summary.insert(1, "sim", run.sim)
         summaries.append(summary)
     title = "## Runs" if not left_out else f"## Runs (common tasks only: {', '.join(tasks) or 'none'})"
-    sections = [title, "", summary_markdown(pd.concat(summaries, ignore_index=True), ("run", *GROUP_COLUMNS))]
+    labels = ("run", *(["sim"] if labelled else []), *GROUP_COLUMNS)
+    sections = [title, "", summary_markdown(pd.concat(summaries, ignore_index=True), labels)]
     tables = []
     for run in runs[1:]:
         table, only_base, only_run = paired_table(runs[0], run)
         heading = f"## {run.label} vs baseline {runs[0].label} (paired by task, episode_id, seed)"
+        if labelled:
+            heading += f" [{run.sim} sim vs {runs[0].sim} sim]"
         unmatched = (f"Unmatched episodes, excluded: {only_base} only in {runs[0].label}, {only_run} only in "
                      f"{run.label}.")
         if table.loc[table["task"] == ALL_TASKS, "pairs"].item() == 0:

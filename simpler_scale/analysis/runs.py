@@ -13,6 +13,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pandas as pd
+import yaml
 
 from simpler_scale.results.episodes import EPISODE_KEY, GROUP_COLUMNS, ResultsStore
 from simpler_scale.results.folder import EPISODES_FILE, PARQUET_FILE, STEPS_FOLDER
@@ -21,6 +22,12 @@ from simpler_scale.results.steps import read_steps
 ALL_TASKS = "all"  # the task label of a table's row pooled over every task
 SCORE_COLUMNS = ("u_mean", "u_max", "gamma_mean", "p_max_mean")
 NEEDED_COLUMNS = (*GROUP_COLUMNS, *EPISODE_KEY, "success", *SCORE_COLUMNS)
+
+
+CONFIG_FILE = "config.yaml"  # the run folder's resolved configuration (written by the evaluation, not imported here)
+MIXED_SIMS_WARNING = ("runs on the CPU sim and the GPU sim are different benchmarks (the GPU sim's IK takes one "
+                      "Levenberg–Marquardt step per action where the CPU sim's runs pinocchio to convergence): each "
+                      "row is labelled with its sim, and rows of different sims are never pooled")
 
 
 class AnalysisError(ValueError):
@@ -33,6 +40,23 @@ class Run:
     path: Path
     episodes: pd.DataFrame  # one row per finished episode, typed (bool success, int keys, float scores)
     steps: pd.DataFrame | None = None  # with ``steps=True``: the steps of those episodes and their ``episode_success``
+    sim: str = "cpu"  # the physics backend it ran on, "cpu" or "gpu" (``sim_of``)
+
+
+def sim_of(path: Path) -> str:
+    """``cpu`` or ``gpu``: the ``env.sim_backend`` of the run folder's ``config.yaml`` (``cuda`` is the GPU sim; a
+    folder without one, e.g. made before it was written, counts as the default CPU sim)."""
+    try:
+        config = yaml.safe_load((Path(path) / CONFIG_FILE).read_text()) or {}
+    except (OSError, yaml.YAMLError):
+        return "cpu"
+    backend = (config.get("env") or {}).get("sim_backend", "cpu")
+    return "cpu" if backend == "cpu" else "gpu"
+
+
+def mixed_sims(sims: Iterable[str]) -> bool:
+    """Whether runs of both sims meet (then tables label each row's sim and warn ``MIXED_SIMS_WARNING``)."""
+    return len(set(sims)) > 1
 
 
 def load_run(path: Path, *, steps: bool = False) -> Run:
@@ -74,7 +98,7 @@ def load_run(path: Path, *, steps: bool = False) -> Run:
     if steps:
         outcomes = episodes[[*EPISODE_KEY, "success"]].rename(columns={"success": "episode_success"})
         step_table = read_steps(path).merge(outcomes, on=list(EPISODE_KEY), how="inner")
-    return Run(label=path.name or str(path), path=path, episodes=episodes, steps=step_table)
+    return Run(label=path.name or str(path), path=path, episodes=episodes, steps=step_table, sim=sim_of(path))
 
 
 def load_runs(paths: Iterable[Path], *, steps: bool = False) -> list[Run]:

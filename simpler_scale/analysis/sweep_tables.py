@@ -15,7 +15,7 @@ import pandas as pd
 
 from simpler_scale.analysis.paired import differences_markdown, paired_table
 from simpler_scale.analysis.plots import grouped_bars, saved_figure, success_bars
-from simpler_scale.analysis.runs import AnalysisError, load_run
+from simpler_scale.analysis.runs import MIXED_SIMS_WARNING, AnalysisError, load_run, mixed_sims, sim_of
 from simpler_scale.results.episodes import ResultsStore
 from simpler_scale.results.summary import AVERAGE, format_cell, ordered_tasks, summarize
 
@@ -54,20 +54,22 @@ def sweep_table(entries: Iterable[tuple[str, str, Path]]) -> pd.DataFrame:
             if summary.empty:
                 continue
             rows.append({"block": block, "row": row_label(run.method), "run": run.run_dir.name,
-                         **summary.iloc[0].to_dict()})
+                         "sim": sim_of(run.run_dir), **summary.iloc[0].to_dict()})
     return pd.DataFrame(rows)
 
 
 def table_markdown(table: pd.DataFrame) -> str:
     tasks = ordered_tasks(c for c in table.columns if f"{c}_std" in table.columns and c != AVERAGE
                           and not c.startswith("any_step_"))
-    header = ["model", "method", "seeds", "episodes", *tasks, AVERAGE]
-    lines = ["Success rate (%), final step, mean ± sample std over seeds", "",
+    labelled = mixed_sims(table["sim"])
+    header = ["model", "method", *(["sim"] if labelled else []), "seeds", "episodes", *tasks, AVERAGE]
+    lines = [*([f"warning: {MIXED_SIMS_WARNING}", ""] if labelled else []),
+             "Success rate (%), final step, mean ± sample std over seeds", "",
              "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     previous = None
     for _, row in table.iterrows():
-        cells = [row["block"] if row["block"] != previous else "", row["row"], str(row["seeds"]),
-                 str(row["episodes"])]
+        cells = [row["block"] if row["block"] != previous else "", row["row"], *([row["sim"]] if labelled else []),
+                 str(row["seeds"]), str(row["episodes"])]
         cells += [format_cell(row[name], row[f"{name}_std"]) for name in [*tasks, AVERAGE]]
         lines.append("| " + " | ".join(cells) + " |")
         previous = row["block"]
@@ -86,10 +88,12 @@ def sweep_deltas(entries: Iterable[tuple[str, str, Path]]) -> list[tuple[str, st
             continue
         for run in others:
             try:
-                table, _, _ = paired_table(baseline, load_run(run.run_dir))
+                other = load_run(run.run_dir)
+                table, _, _ = paired_table(baseline, other)
             except AnalysisError:
                 continue
-            deltas.append((block, run.method, table))
+            label = run.method if other.sim == baseline.sim else f"{run.method} [{other.sim} sim vs {baseline.sim} sim]"
+            deltas.append((block, label, table))
     return deltas
 
 
