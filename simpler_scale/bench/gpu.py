@@ -106,7 +106,7 @@ def _play(policy, name: str, method: str, stream: list[list[Observation]], seeds
     actions, tokens = [], []
     for observations in stream:
         actions.append(policy.act_batch(observations, methods))
-        tokens.append([[t.token for t in trace.tokens] if trace is not None else None for trace in policy.last_traces])
+        tokens.append([[t.token_id for t in trace.tokens] if trace is not None else None for trace in policy.last_traces])
     return actions, tokens
 
 
