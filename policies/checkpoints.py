@@ -22,6 +22,9 @@ METADATA_FILES = ("*.json", "*.model", "**/*.json", "**/*.model")
 """The small files a Hub download fetches first, to validate before the weights: configs, index, tokenizers."""
 WEIGHT_FILES = ("*.safetensors", "**/*.safetensors")
 """The weights, fetched only once the metadata passed; never pickles or code."""
+OPENPI_FILES = ("params/*", "assets/*", "*/params/*", "*/assets/*")
+"""An openpi checkpoint's second pass (its step folder at the repository root or one level down): the orbax params
+and the normalisation assets, never ``train_state/`` (optimiser state, twice the params)."""
 TOKENIZER_FILES = ("tokenizer.json", "tokenizer_config.json", "special_tokens_map.json", "tokenizer.model",
                    "processor_config.json", "**/tokenizer.json", "**/tokenizer_config.json")
 """What a companion repository used only for its tokenizer contributes (never its weights)."""
@@ -146,10 +149,12 @@ def weight_files(folder: Path) -> list[Path]:
 
 
 def resolve_checkpoint(checkpoint: str | Path, validate: Callable[[Path], Any] | None = None, *,
-                       metadata: Sequence[str] = METADATA_FILES, weights: Sequence[str] = WEIGHT_FILES) -> Path:
+                       metadata: Sequence[str] = METADATA_FILES,
+                       weights: Sequence[str] | Callable[[Path], Sequence[str]] = WEIGHT_FILES) -> Path:
     """A local folder for ``checkpoint``; a Hub id is fetched in two passes: the small ``metadata`` files first,
     checked by ``validate(folder)`` (so a wrong repository fails in seconds), then the ``weights`` (none for a
-    companion repository used only for its tokenizer: pass ``weights=()``). A local folder is validated too."""
+    companion repository used only for its tokenizer: pass ``weights=()``; a callable chooses them from the
+    metadata folder, e.g. by layout). A local folder is validated too."""
     path = Path(checkpoint).expanduser()
     if path.exists():
         if not path.is_dir():
@@ -165,6 +170,7 @@ def resolve_checkpoint(checkpoint: str | Path, validate: Callable[[Path], Any] |
     folder = _download(name, metadata)
     if validate is not None:
         validate(folder)
+    weights = weights(folder) if callable(weights) else weights
     return _download(name, weights) if weights else folder
 
 

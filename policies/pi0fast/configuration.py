@@ -43,6 +43,7 @@ from policies.checkpoints import CheckpointError, read_json_object
 logger = logging.getLogger(__name__)
 
 PROMPT_FORMATS = ("openpi", "lerobot")
+IMAGE_RESIZES = ("area", "pad")
 NORMALIZATION_MODES = ("IDENTITY", "MEAN_STD", "MIN_MAX", "QUANTILES", "QUANTILE10")
 PALIGEMMA_VOCAB = 257152
 LEROBOT_WEIGHT_PREFIXES = ("model.paligemma_with_expert.paligemma.", "paligemma_with_expert.paligemma.")
@@ -98,7 +99,7 @@ class Pi0FastConfig:
     """Everything the policy needs beyond the weights."""
 
     paligemma: PaliGemmaConfig
-    layout: str  # "lerobot" or "paligemma": how the weights are named
+    layout: str  # "lerobot", "paligemma" or "openpi": how the weights are named
     prompt_format: str = "openpi"
     relaxed_decoding: bool = False  # FAST decode pads/truncates instead of returning zeros (LeRobot)
     validate_action_prefix: bool = False  # LeRobot: a generation not starting with "Action:" decodes to zeros
@@ -113,10 +114,17 @@ class Pi0FastConfig:
     text_tokenizer: str = "google/paligemma-3b-pt-224"
     action_tokenizer: str = "physical-intelligence/fast"
     dtype: str = "float32"
+    decode_position_gap: int = 0  # openpi's sample_actions: decode step k at position prefix_len + 1 + k (gap 1)
+    padding_cameras: int = 0  # black frames after the camera, attended (openpi π0-FAST; LeRobot masks its own out)
+    image_resize: str = "area"  # "area": OpenCV area filter to a square (SIMPLER wrappers); "pad": openpi's resize_with_pad
 
     def __post_init__(self):
         if self.prompt_format not in PROMPT_FORMATS:
             raise ValueError(f"unknown prompt_format {self.prompt_format!r}; choose from {', '.join(PROMPT_FORMATS)}")
+        if self.image_resize not in IMAGE_RESIZES:
+            raise ValueError(f"unknown image_resize {self.image_resize!r}; choose from {', '.join(IMAGE_RESIZES)}")
+        if self.decode_position_gap < 0 or self.padding_cameras < 0:
+            raise ValueError("decode_position_gap and padding_cameras must be >= 0")
         for kind, mode in self.normalization.items():
             if mode not in NORMALIZATION_MODES:
                 raise ValueError(f"unknown {kind} normalisation {mode!r}; choose from {', '.join(NORMALIZATION_MODES)}")

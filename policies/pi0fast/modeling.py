@@ -98,14 +98,18 @@ class Pi0FastModel(nn.Module):
         return self.language_model.embed_tokens(ids)
 
     @torch.no_grad()
-    def prefill(self, prefixes: Sequence[torch.Tensor]) -> tuple[torch.Tensor, Generation]:
+    def prefill(self, prefixes: Sequence[torch.Tensor], decode_position_gap: int = 0
+                ) -> tuple[torch.Tensor, Generation]:
         """Runs B bidirectional prefixes (each (L_b, width) or (1, L_b, width)), left-padded to one length
-        (``policies.batching``); returns the logits (B, V) that choose each sample's first token and the state."""
+        (``policies.batching``); returns the logits (B, V) that choose each sample's first token and the state.
+
+        The generated tokens then take positions from prefix length + ``decode_position_gap`` on (openpi: 1)."""
         prefixes = [p.reshape(-1, p.shape[-1]) for p in prefixes]
         lengths = torch.tensor([len(p) for p in prefixes], device=prefixes[0].device)
         length = int(lengths.max())
         embeds = torch.stack([torch.nn.functional.pad(p, (0, 0, length - len(p), 0)) for p in prefixes])
         padding, positions = LeftPadding.of(lengths, first_position=0)
+        padding.next_positions = padding.next_positions + decode_position_gap
         state = Generation(DynamicCache(config=self.paligemma.config.text_config), padding)
         mask = padding.prefill_mask(embeds.dtype) if padding.any else None
         return self._run(embeds, positions, mask, state.cache), state
@@ -151,7 +155,6 @@ def load_weights(model: Pi0FastModel, tensors: dict[str, tuple[Path, str, tuple[
                  device: torch.device, dtype: torch.dtype) -> None:
     """Copies the checkpoint (as ``dtype``, onto ``device``) into ``model``, checking names and shapes against the
     module's own."""
-    expected = {k: tuple(v.shape) for k, v in model.paligemma.state_dict().items()}
     source = ", ".join(sorted({str(file) for file, _, _ in tensors.values()})) or "the checkpoint"
     tensors = dict(tensors)
     if HEAD_KEY in tensors and EMBED_KEY in tensors:
@@ -160,21 +163,32 @@ def load_weights(model: Pi0FastModel, tensors: dict[str, tuple[Path, str, tuple[
     if tied is None:
         raise WeightLoadError(f"{source} has neither {HEAD_KEY} nor {EMBED_KEY}")
     tensors[EMBED_KEY] = tied
-    wanted = set(expected) - {HEAD_KEY}
-    missing = sorted(wanted - set(tensors))
-    unexpected = sorted(set(tensors) - wanted)
-    mismatched = sorted(f"{k}: checkpoint {tensors[k][2]} vs model {expected[k]}"
-                        for k in wanted & set(tensors) if tensors[k][2] != expected[k])
-    problems = [f"{len(items)} {what}: {', '.join(items[:20])}" for what, items in
-                (("missing", missing), ("unexpected", unexpected), ("with mismatched shapes", mismatched)) if items]
-    if problems:
-        raise WeightLoadError(f"{source} does not fit the π0-FAST model: " + "; ".join(problems))
+    check_fit(model, {k: shape for k, (_, _, shape) in tensors.items()}, source)
     state = {}
     for file in {file for file, _, _ in tensors.values()}:
         with safe_open(file, "pt", device=str(device)) as handle:
             for target, (source_file, key, _) in tensors.items():
                 if source_file == file:
                     state[target] = handle.get_tensor(key).to(dtype)
+    assign_state(model, state)
+
+
+def check_fit(model: Pi0FastModel, shapes: dict[str, tuple[int, ...]], source: str) -> None:
+    """Module key → shape of a checkpoint (the tied weight as ``embed_tokens``) against the module's own."""
+    expected = {k: tuple(v.shape) for k, v in model.paligemma.state_dict().items()}
+    wanted = set(expected) - {HEAD_KEY}
+    missing = sorted(wanted - set(shapes))
+    unexpected = sorted(set(shapes) - wanted)
+    mismatched = sorted(f"{k}: checkpoint {tuple(shapes[k])} vs model {expected[k]}"
+                        for k in wanted & set(shapes) if tuple(shapes[k]) != expected[k])
+    problems = [f"{len(items)} {what}: {', '.join(items[:20])}" for what, items in
+                (("missing", missing), ("unexpected", unexpected), ("with mismatched shapes", mismatched)) if items]
+    if problems:
+        raise WeightLoadError(f"{source} does not fit the π0-FAST model: " + "; ".join(problems))
+
+
+def assign_state(model: Pi0FastModel, state: dict[str, torch.Tensor]) -> None:
+    """Puts checked tensors (module keys, the tied weight as ``embed_tokens``) into the model as they are."""
     model.paligemma.load_state_dict(state, strict=False, assign=True)
     model.paligemma.lm_head.weight = model.language_model.embed_tokens.weight
 

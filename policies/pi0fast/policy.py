@@ -131,10 +131,14 @@ class Pi0FastPolicy(ChunkPolicyBase):
 
         def generate(choose: BatchChooser) -> list[list[int]]:
             model = self.model
-            images = model.embed_image(torch.cat([i.pixels for i in inputs]))
+            frames = torch.cat([i.pixels for i in inputs])
+            blank = torch.full_like(frames, -1.0)  # a black uint8 frame in [-1, 1]
+            images = torch.cat([model.embed_image(pixels) for pixels in (frames, *[blank] * self.config.padding_cameras)],
+                               dim=1)
             text = [model.embed_text(torch.tensor([ids], device=self.device))[0] for ids in prefixes]
             logits, state = model.prefill([torch.cat([image, t.to(image.dtype)]) for image, t in zip(images, text,
-                                                                                                       strict=True)])
+                                                                                                       strict=True)],
+                                          decode_position_gap=self.config.decode_position_gap)
             generated: list[list[int]] = [[] for _ in range(batch)]
             fast_positions = [0] * batch
             running = list(range(batch))
@@ -169,10 +173,11 @@ class Pi0FastPolicy(ChunkPolicyBase):
                              f"{state.shape}")
         if not np.isfinite(state).all():
             raise ValueError(f"the state must be finite, got {state}")
-        normalized = self.normalizer.normalize(STATE_KEY, torch.from_numpy(state.astype(np.float32))).numpy()
+        precision = np.float64 if self.normalizer.convention == "openpi" else np.float32  # as each reference runs
+        normalized = self.normalizer.normalize(STATE_KEY, torch.from_numpy(state.astype(precision))).numpy()
         prompt = prompt_text(observation.instruction, discretize_state(normalized), self.config.prompt_format)
         ids, mask = self.text.prompt_ids(prompt, self.config.tokenizer_max_length)
-        pixels = image_pixels(observation.image, self.config.image_size).to(self.device)
+        pixels = image_pixels(observation.image, self.config.image_size, self.config.image_resize).to(self.device)
         return PreparedInputs(pixels, normalized, prompt, ids, mask)
 
     def _prefix_ids(self, inputs: PreparedInputs) -> list[int]:
@@ -199,14 +204,16 @@ class Pi0FastPolicy(ChunkPolicyBase):
         return [self.config.vocab_size - 1 - self.config.fast_skip_tokens - i for i in ids]
 
     def decode_actions(self, generated: list[int]) -> np.ndarray:
-        """The normalised (chunk_size, action_dim) chunk of a generation, in float32 as LeRobot returns it."""
+        """The normalised (chunk_size, action_dim) chunk of a generation, in float32 as LeRobot returns it (float64
+        under openpi's normaliser, whose numpy transforms keep the decoder's float64)."""
         fast_ids = self.fast_ids(generated)
         shape = (self.config.chunk_size, self.config.action_dim)
+        dtype = np.float64 if self.normalizer.convention == "openpi" else np.float32
         if fast_ids is None:
             self.missing_prefix += 1
             logger.warning("π0-FAST: the generation %s has no 'Action:' part; returning a zero chunk", generated)
-            return np.zeros(shape, dtype=np.float32)
-        return self.fast.decode(fast_ids, *shape, relaxed=self.config.relaxed_decoding).astype(np.float32)
+            return np.zeros(shape, dtype=dtype)
+        return self.fast.decode(fast_ids, *shape, relaxed=self.config.relaxed_decoding).astype(dtype)
 
     def unnormalize(self, normalized: np.ndarray) -> np.ndarray:
         return self.normalizer.unnormalize(ACTION_KEY, torch.from_numpy(normalized)).numpy()

@@ -14,6 +14,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
+from PIL import Image
 from safetensors.torch import load_file
 from tokenizers import Tokenizer
 
@@ -38,19 +39,32 @@ ACTION_PREFIX = "Action: "
 ACTION_END = "|"
 
 
-def image_pixels(image: np.ndarray, size: int) -> torch.Tensor:
+def image_pixels(image: np.ndarray, size: int, resize: str = "area") -> torch.Tensor:
     """uint8 RGB (H, W, 3) → (1, 3, size, size) float32 in [-1, 1].
 
-    A frame of another size is resized with OpenCV's area filter, as the community SIMPLER wrappers do before
-    LeRobot sees it (LeRobot's own resize-with-pad then never runs).
+    A frame of another size is resized with OpenCV's area filter (``resize="area"``), as the community SIMPLER
+    wrappers do before LeRobot or openpi's server see it (their own resize-with-pad then never runs), or with
+    openpi's ``resize_with_pad`` (``"pad"``: PIL bilinear keeping the aspect ratio, centred on black).
     """
     image = np.asarray(image)
     if image.dtype != np.uint8 or image.ndim != 3 or image.shape[2] != 3:
         raise ValueError(f"the image must be uint8 RGB (H, W, 3), got dtype {image.dtype} and shape {image.shape}")
     if image.shape[:2] != (size, size):
-        image = cv2.resize(image, (size, size), interpolation=cv2.INTER_AREA)
+        image = resize_with_pad(image, size) if resize == "pad" else cv2.resize(image, (size, size),
+                                                                                 interpolation=cv2.INTER_AREA)
     unit = torch.from_numpy(image / 255.0).float().permute(2, 0, 1)[None]
     return unit * 2.0 - 1.0
+
+
+def resize_with_pad(image: np.ndarray, size: int) -> np.ndarray:
+    """openpi_client's ``image_tools.resize_with_pad`` for one square target, step for step."""
+    height, width = image.shape[:2]
+    ratio = max(width / size, height / size)
+    resized_height, resized_width = int(height / ratio), int(width / ratio)
+    resized = Image.fromarray(image).resize((resized_width, resized_height), resample=Image.BILINEAR)
+    canvas = Image.new(resized.mode, (size, size), 0)
+    canvas.paste(resized, (max(0, int((size - resized_width) / 2)), max(0, int((size - resized_height) / 2))))
+    return np.asarray(canvas)
 
 
 def discretize_state(normalized: np.ndarray) -> np.ndarray:
@@ -113,15 +127,27 @@ _REQUIRED_STATS = {"MEAN_STD": ("mean", "std"), "MIN_MAX": ("min", "max"), "QUAN
                    "QUANTILE10": ("q10", "q90")}
 
 
+NORMALIZER_CONVENTIONS = ("lerobot", "openpi")
+
+
 @dataclass
 class Normalizer:
-    """LeRobot's normaliser for the state and the action: ``modes`` by feature type, ``stats`` by feature key."""
+    """The normaliser for the state and the action: ``modes`` by feature type, ``stats`` by feature key.
+
+    ``convention="lerobot"`` is LeRobot's arithmetic (float32, ``eps`` replaces a zero span); ``"openpi"`` is
+    openpi's (``(x − q01) / (q99 − q01 + eps) · 2 − 1`` with eps 1e-6 always added, in float64 as its numpy
+    transforms run, so float64 comes out; statistics longer than the values are cut to them, shorter ones leave the extra dims as they are).
+    """
 
     modes: dict[str, str]
     stats: dict[str, dict[str, torch.Tensor]]
     eps: float = 1e-8
+    convention: str = "lerobot"
 
     def __post_init__(self):
+        if self.convention not in NORMALIZER_CONVENTIONS:
+            raise ValueError(f"unknown normaliser convention {self.convention!r}; choose from "
+                             f"{', '.join(NORMALIZER_CONVENTIONS)}")
         for key, kind in FEATURE_TYPES.items():
             mode = self.modes.get(kind, "IDENTITY")
             if mode not in NORMALIZATION_MODES:
@@ -136,7 +162,7 @@ class Normalizer:
         return cls({}, {})
 
     @classmethod
-    def from_lerobot(cls, folder: Path) -> Normalizer | None:
+    def from_lerobot(cls, folder: Path, convention: str = "lerobot") -> Normalizer | None:
         """The normaliser of ``policy_preprocessor.json`` (state) and ``policy_postprocessor.json`` (action), or
         None when the folder has neither.
 
@@ -162,7 +188,7 @@ class Normalizer:
                 stats[key] = _load_stats(folder, path, step).get(key, {})
             eps = float(step["config"].get("eps", eps))
         try:
-            return cls(modes, stats, eps)
+            return cls(modes, stats, eps, convention)
         except ValueError as error:
             raise CheckpointError(f"{folder}: {error}") from None
 
@@ -180,6 +206,8 @@ class Normalizer:
         mode = self.modes.get(FEATURE_TYPES[key], "IDENTITY")
         if mode == "IDENTITY":
             return x
+        if self.convention == "openpi":
+            return self._apply_openpi(key, x, mode, inverse)
         stats = {name: t.to(x.device, x.dtype) for name, t in self.stats[key].items()}
         if mode == "MEAN_STD":
             mean, std = stats["mean"], stats["std"]
@@ -190,6 +218,21 @@ class Normalizer:
         if mode == "MIN_MAX":
             return (x + 1) / 2 * span + low if inverse else 2 * (x - low) / span - 1
         return (x + 1.0) * span / 2.0 + low if inverse else 2.0 * (x - low) / span - 1.0
+
+    def _apply_openpi(self, key: str, x: torch.Tensor, mode: str, inverse: bool) -> torch.Tensor:
+        """openpi's ``Normalize`` / ``Unnormalize`` (transforms.py) for quantile or z-score statistics."""
+        if mode not in ("QUANTILES", "MEAN_STD"):
+            raise ValueError(f"openpi normalises with QUANTILES or MEAN_STD, not {mode}")
+        low, high = (self.stats[key][name].double() for name in _REQUIRED_STATS[mode])
+        dims = min(len(low), x.shape[-1])
+        low, high, values = low[:dims], high[:dims], x.double()
+        head = values[..., :dims]
+        if mode == "QUANTILES":
+            head = (head + 1.0) / 2.0 * (high - low + self.eps) + low if inverse else \
+                (head - low) / (high - low + self.eps) * 2.0 - 1.0
+        else:  # low, high = mean, std
+            head = head * (high + self.eps) + low if inverse else (head - low) / (high + self.eps)
+        return torch.cat([head, values[..., dims:]], dim=-1)
 
 
 def _processor_step(path: Path, registry_name: str) -> dict | None:
@@ -214,5 +257,5 @@ def _load_stats(folder: Path, pipeline: Path, step: dict) -> dict[str, dict[str,
     stats: dict[str, dict[str, torch.Tensor]] = {}
     for flat, tensor in load_file(str(path)).items():
         key, stat = flat.rsplit(".", 1)
-        stats.setdefault(key, {})[stat] = tensor.float()
+        stats.setdefault(key, {})[stat] = tensor if tensor.dtype == torch.float64 else tensor.float()
     return stats
