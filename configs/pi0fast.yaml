@@ -1,10 +1,14 @@
 # π0-FAST on SIMPLER-WidowX, with the SCALE paper's hyper-parameters.
 policy: pi0fast
 # No Bridge-fine-tuned pi0-FAST is published in a PyTorch (LeRobot) layout, so there is no default: pass a
-# LeRobot pi0_fast folder or hub id with --checkpoint (e.g. your own Bridge fine-tune), or --checkpoint tiny.
+# LeRobot pi0_fast folder, an openpi checkpoint (e.g. HaomingSong/openpi0-fast-bridge-fft; needs .[openpi]), the
+# folder `python -m simpler_scale.convert openpi` made of one, a hub id, or --checkpoint tiny.
 checkpoint: null
 checkpoint_aliases: {}
-policy_options: {}          # passed to policies.pi0fast.load (e.g. chunk execution)
+# Passed to policies.pi0fast.load (e.g. chunk execution). For an openpi checkpoint:
+#   openpi_preset: bridge                   # its policy I/O (policies/pi0fast/presets.py); bridge is the default
+#   text_tokenizer: PATH|HUB_ID             # the PaliGemma text tokenizer (default google/paligemma-3b-pt-224)
+policy_options: {}
 # The largest vocabulary slice a sampled position sees: the FAST ids (tiny: 1024, real: 2048). It bounds decoding.eps: eps * (|V| - 1) < 1.
 largest_vocab_slice: 2048
 

@@ -72,7 +72,7 @@ setup_venv() {
   # setuptools notes "Editable installation." on every editable install, whatever pyproject.toml says; the packaging
   # itself warns about nothing (tests/test_packaging.py), so that note is the one line silenced.
   PYTHONWARNINGS="ignore:Editable installation" \
-    "$venv/bin/python" -m pip install -q -c "$root/requirements.lock" -e "$root[dev,ray]"
+    "$venv/bin/python" -m pip install -q -c "$root/requirements.lock" -e "$root[dev,ray,openpi]"
   echo "$want" >"$stamp"
 }
 

@@ -2,8 +2,9 @@
 # every decoding method against greedy, for zero-shot and Bridge-fine-tuned SpatialVLA and a Bridge pi0-FAST.
 # The paper's hyper-parameters come from configs/<policy>.yaml; `set` overrides them for every run.
 #   python -m simpler_scale.sweep configs/sweeps/table3.yaml --executor ray --workers 4 --batch-size 8
-# pi0-FAST: no Bridge checkpoint is published in a PyTorch (LeRobot) layout; replace the placeholder path below
-# with your LeRobot pi0_fast folder (or hub id) before running, or delete that entry.
+# pi0-FAST: the public Bridge fine-tune is an openpi (JAX/orbax) checkpoint, loaded directly (needs the `openpi`
+# extra; the Hub download fetches its params/ and assets/ only) or, converted once with `python -m
+# simpler_scale.convert openpi`, from the LeRobot folder that writes (replace the id with that folder).
 name: table3
 tasks: all
 episodes: "0:24"
@@ -12,4 +13,4 @@ set: {}
 runs:
   - {policy: spatialvla, checkpoint: zero-shot,  methods: [greedy, sampling, topk, topp, scale]}
   - {policy: spatialvla, checkpoint: fine-tuned, methods: [greedy, sampling, topk, topp, scale]}
-  - {policy: pi0fast,    checkpoint: /models/pi0fast-bridge, methods: [greedy, sampling, topk, topp, scale]}
+  - {policy: pi0fast,    checkpoint: HaomingSong/openpi0-fast-bridge-fft, methods: [greedy, sampling, topk, topp, scale]}

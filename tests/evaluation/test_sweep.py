@@ -73,7 +73,7 @@ def test_shipped_sweep_files_are_valid():
     table3 = grid.load_sweep(REPO / "configs" / "sweeps" / "table3.yaml")
     assert (table3.tasks, table3.episodes, table3.seeds) == ("all", "0:24", [0, 1, 2])
     assert [(r.policy, r.checkpoint) for r in table3.runs] == [
-        ("spatialvla", "zero-shot"), ("spatialvla", "fine-tuned"), ("pi0fast", "/models/pi0fast-bridge")]
+        ("spatialvla", "zero-shot"), ("spatialvla", "fine-tuned"), ("pi0fast", "HaomingSong/openpi0-fast-bridge-fft")]
     assert all(r.methods == ["greedy", "sampling", "topk", "topp", "scale"] for r in table3.runs)
     smoke = grid.load_sweep(REPO / "configs" / "sweeps" / "smoke.yaml")
     assert smoke.tasks == ["carrot"] and smoke.episodes == "0:2"
