@@ -63,6 +63,7 @@ class Pi0FastModel(nn.Module):
             with no_init_weights():
                 self.paligemma = PaliGemmaForConditionalGeneration(config.paligemma)
         self.paligemma.lm_head.weight = self.language_model.embed_tokens.weight
+        self.decode_position_gap = config.decode_position_gap  # openpi decodes step k at prefix length + 1 + k
         self.eval()
 
     @property
@@ -98,18 +99,17 @@ class Pi0FastModel(nn.Module):
         return self.language_model.embed_tokens(ids)
 
     @torch.no_grad()
-    def prefill(self, prefixes: Sequence[torch.Tensor], decode_position_gap: int = 0
-                ) -> tuple[torch.Tensor, Generation]:
+    def prefill(self, prefixes: Sequence[torch.Tensor]) -> tuple[torch.Tensor, Generation]:
         """Runs B bidirectional prefixes (each (L_b, width) or (1, L_b, width)), left-padded to one length
         (``policies.batching``); returns the logits (B, V) that choose each sample's first token and the state.
 
-        The generated tokens then take positions from prefix length + ``decode_position_gap`` on (openpi: 1)."""
+        The generated tokens then take positions from prefix length + the config's ``decode_position_gap`` on."""
         prefixes = [p.reshape(-1, p.shape[-1]) for p in prefixes]
         lengths = torch.tensor([len(p) for p in prefixes], device=prefixes[0].device)
         length = int(lengths.max())
         embeds = torch.stack([torch.nn.functional.pad(p, (0, 0, length - len(p), 0)) for p in prefixes])
         padding, positions = LeftPadding.of(lengths, first_position=0)
-        padding.next_positions = padding.next_positions + decode_position_gap
+        padding.next_positions = padding.next_positions + self.decode_position_gap
         state = Generation(DynamicCache(config=self.paligemma.config.text_config), padding)
         mask = padding.prefill_mask(embeds.dtype) if padding.any else None
         return self._run(embeds, positions, mask, state.cache), state

@@ -137,8 +137,7 @@ class Pi0FastPolicy(ChunkPolicyBase):
                                dim=1)
             text = [model.embed_text(torch.tensor([ids], device=self.device))[0] for ids in prefixes]
             logits, state = model.prefill([torch.cat([image, t.to(image.dtype)]) for image, t in zip(images, text,
-                                                                                                       strict=True)],
-                                          decode_position_gap=self.config.decode_position_gap)
+                                                                                                       strict=True)])
             generated: list[list[int]] = [[] for _ in range(batch)]
             fast_positions = [0] * batch
             running = list(range(batch))
