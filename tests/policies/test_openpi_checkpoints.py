@@ -57,7 +57,7 @@ def test_a_missing_array_is_named_through_the_cli(checkpoint, tmp_path, capsys):
 
 def test_a_wrong_shape_is_named(checkpoint):
     pytest.importorskip("tensorstore")
-    from tests.policies.openpi_trees import write_params
+    from tests.policies.openpi_trees import write_params  # deferred: it imports the optional tensorstore
 
     leaves = {name: tensor.numpy() for name, tensor in read_params(checkpoint / STEP).items()}
     leaves["PaliGemma/img/head/bias"] = leaves["PaliGemma/img/head/bias"][:-1]

@@ -4,6 +4,7 @@ running openpi @ 15a9616; see its README): direct load of the orbax checkpoint a
 from __future__ import annotations
 
 import json
+import subprocess
 import sys
 from pathlib import Path
 
@@ -15,6 +16,7 @@ from safetensors.numpy import load_file
 from policies.pi0fast import load
 from policies.pi0fast.conversion import convert_openpi
 from policies.pi0fast.policy import Pi0FastPolicy
+from policies.pi0fast.processing import image_pixels
 from simpler_scale.core.types import Observation
 
 FIXTURE = Path(__file__).parents[1] / "fixtures" / "openpi-tiny"
@@ -126,8 +128,6 @@ def test_actions_match_openpi_exactly(policy, reference, arrays, index):
 
 def test_openpi_resize_with_pad_reproduces_its_224_image(direct, reference, arrays):
     pad = direct.config.with_overrides(image_resize="pad")
-    from policies.pi0fast.processing import image_pixels
-
     pixels = image_pixels(arrays["obs1_image_raw"], 224, pad.image_resize)
     expected = torch.from_numpy(arrays["obs1_image_224_uint8"] / 255.0).float().permute(2, 0, 1)[None] * 2 - 1
     torch.testing.assert_close(pixels, expected, atol=0, rtol=0)
@@ -149,8 +149,6 @@ def test_the_converted_folder_equals_the_direct_load_bit_for_bit(direct, convert
 def test_the_converted_folder_loads_without_tensorstore(tmp_path):
     pytest.importorskip("tensorstore")
     out = convert_openpi(str(CHECKPOINT), tmp_path / "converted")
-    import subprocess
-
     code = ("import sys; sys.modules['tensorstore'] = None\n"
             "from policies.pi0fast import load\n"
             f"policy = load({str(out)!r})\n"
