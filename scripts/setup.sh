@@ -133,7 +133,7 @@ setup_venv() {
   # itself warns about nothing (tests/test_packaging.py), so that note is the one line silenced. The lock's
   # torch==VERSION accepts the build just installed, so this install keeps it.
   PYTHONWARNINGS="ignore:Editable installation" \
-    run "$venv/bin/python" -m pip install -q -c "$root/requirements.lock" -e "$root[dev,ray]"
+    run "$venv/bin/python" -m pip install -q -c "$root/requirements.lock" -e "$root[dev,ray,openpi]"
   [ "$dry_run" = 1 ] && return 0
   "$venv/bin/python" -c 'import sys, torch; sys.exit((torch.version.cuda is None) != (sys.argv[1] == "cpu"))' \
     "$build" || log "warning: the installed torch is not the $build build ($("$venv/bin/python" -c \
