@@ -74,7 +74,7 @@ def test_dry_run_prints_the_torch_build_and_installs_nothing(machine, torch, dri
     installs = _installs(stdout)
     assert len(installs) == 3, stdout  # pip itself, torch, the project
     assert installs[1].endswith(expected), installs
-    assert installs[2].endswith(f"-c {REPO}/requirements.lock -e {REPO}\\[dev\\,ray\\]"), installs
+    assert installs[2].endswith(f"-c {REPO}/requirements.lock -e {REPO}\\[dev\\,ray\\,openpi\\]"), installs
     assert all(call.startswith("-m pip install --dry-run") for call in calls), calls  # only the probe ran
     assert not (machine.venv / ".installed").exists()
 
