@@ -1,14 +1,30 @@
-"""Shared test helpers: the read-only inputs in ../shared (fixtures, offline assets) and skips when absent."""
+"""Shared test helpers: the read-only inputs in ../shared (fixtures, offline assets) and skips when absent, and the
+one place that gives every process a test starts the same signals and environment however pytest was started."""
 
 from __future__ import annotations
 
 import os
+import signal
 from pathlib import Path
 
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("SIMPLER_SHARED", REPO.parent / "shared"))
+
+
+def pytest_configure(config):
+    """Runs before any test spawns a process. A background job (``… &``, nohup, a CI wrapper) starts with SIGINT
+    ignored and every child inherits that (our run rightly honours it), so the Ctrl-C tests would see no Ctrl-C:
+    the test process takes back the default handlers, and its children (exec resets a handler, not an ignore)
+    start with the default dispositions. The environment names this checkout and its ../shared, whatever the
+    working directory, the virtualenv's editable install or a machine's own ``MS_ASSET_DIR``."""
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT, signal.SIGTERM})
+    os.environ["PYTHONPATH"] = os.pathsep.join([str(REPO), *filter(None, [os.environ.get("PYTHONPATH")])])
+    os.environ["SIMPLER_SHARED"] = str(SHARED)
+    os.environ.pop("MS_ASSET_DIR", None)  # the tests' assets are ../shared's; tests that need it set it themselves
 
 
 def shared_path(*parts: str) -> Path:

@@ -1,4 +1,7 @@
-"""Helpers for tests that run a command (``run``, ``sweep``) as a real subprocess and signal it mid-run."""
+"""Helpers for tests that start a process (``run``, ``sweep``, a Ray worker) and act once it has done something.
+
+Every wait is for an observable event (a file, a row, a pid) and is bounded for a loaded two-core machine: an
+episode that takes 15 s alone takes about three times that beside other work."""
 
 from __future__ import annotations
 
@@ -7,6 +10,9 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+
+WAIT_SECONDS = 600.0
+"""The bound on every wait for a child's event or exit: minutes beyond what a loaded machine needs."""
 
 
 def start(module: str, *args: str) -> subprocess.Popen:
@@ -22,16 +28,26 @@ def rows(path: Path) -> list[dict]:
     return [json.loads(line) for line in path.read_text().splitlines() if line.endswith("}")]
 
 
-def wait_for(predicate, process: subprocess.Popen, seconds: float = 300) -> None:
+def wait_for(what: str, predicate, process: subprocess.Popen | None = None, seconds: float = WAIT_SECONDS) -> None:
+    """Polls ``predicate`` until it holds; fails naming ``what`` it waited for when ``process`` ended first or
+    ``seconds`` passed (then ``process`` is killed), with the process's stderr."""
     deadline = time.monotonic() + seconds
-    while not predicate() and time.monotonic() < deadline and process.poll() is None:
+    while not predicate():
+        ended = process is not None and process.poll() is not None
+        if ended or time.monotonic() > deadline:
+            if predicate():
+                return
+            cause = f"the process ended first (exit code {process.returncode})" if ended else f"{seconds:.0f} s passed"
+            if process is not None and not ended:
+                process.kill()
+            stderr = process.communicate()[1] if process is not None else ""
+            raise AssertionError(f"waited for {what}, but {cause}\n{stderr or ''}")
         time.sleep(0.2)
-    assert predicate(), process.communicate()
 
 
 def signal_after_first_episode(process: subprocess.Popen, episodes: Path, signum: int) -> str:
     """Sends ``signum`` once ``episodes`` (an ``episodes.jsonl``) holds a finished episode; returns the stderr."""
-    wait_for(lambda: len(rows(episodes)) >= 1, process)
+    wait_for(f"a finished episode in {episodes}", lambda: len(rows(episodes)) >= 1, process)
     process.send_signal(signum)
-    _, stderr = process.communicate(timeout=300)
+    _, stderr = process.communicate(timeout=WAIT_SECONDS)
     return stderr

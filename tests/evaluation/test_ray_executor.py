@@ -17,6 +17,7 @@ from simpler_scale.evaluation.config import config_hash, resolve
 from simpler_scale.evaluation.executors import ExecutorError, execute_jobs
 from simpler_scale.evaluation.executors.queue import Progress, RunJob, plan_work
 from simpler_scale.evaluation.plan import EpisodeSpec
+from tests.evaluation.commands import WAIT_SECONDS, start, wait_for
 
 # Not outcomes: timings, and the label of how the asset folder was found (a process that set MS_ASSET_DIR itself
 # reads it back as "MS_ASSET_DIR"; Ray workers started after that inherit it) — the folder is the same.
@@ -82,13 +83,6 @@ def run_in_thread(executor, job: RunJob):
     return thread, outcome
 
 
-def wait_for(condition, timeout: float = 240.0) -> None:
-    deadline = time.monotonic() + timeout
-    while not condition():
-        assert time.monotonic() < deadline, "timed out"
-        time.sleep(0.2)
-
-
 @pytest.mark.sim
 @pytest.mark.slow
 def test_a_killed_worker_requeues_its_episode_and_every_episode_runs_once(tmp_path, ray_cluster):
@@ -97,11 +91,11 @@ def test_a_killed_worker_requeues_its_episode_and_every_episode_runs_once(tmp_pa
     job = make_job(tmp_path, "fault", "scripted", "greedy", range(3), "privileged")
     executor = RayExecutor(workers=1, batch_size=1)
     thread, outcome = run_in_thread(executor, job)
-    wait_for(lambda: len(job.store.rows()) >= 1)  # the driver has handed episode 1 out by now
+    wait_for("the first row", lambda: len(job.store.rows()) >= 1)  # the driver has handed episode 1 out by now
     victim = executor.worker_pids()[0]
     time.sleep(1.0)  # into episode 1 (an episode takes seconds)
     os.kill(victim, signal.SIGKILL)
-    thread.join(timeout=300)
+    thread.join(timeout=WAIT_SECONDS)
     assert not thread.is_alive() and "error" not in outcome, outcome
     assert outcome["played"] == 3 and executor.restarts == 1
     keys = [(r["task"], r["episode_id"], r["seed"]) for r in job.store.rows()]
@@ -117,10 +111,10 @@ def test_an_episode_whose_worker_keeps_dying_ends_the_run_naming_it(tmp_path, ra
     job = make_job(tmp_path, "doomed", "scripted", "greedy", range(2), "privileged")
     executor = RayExecutor(workers=1, batch_size=1, max_retries=0)
     thread, outcome = run_in_thread(executor, job)
-    wait_for(lambda: executor.worker_pids())
+    wait_for("a Ray worker's pid", lambda: executor.worker_pids())
     time.sleep(2.0)  # inside episode 0 (making the env alone takes longer)
     os.kill(executor.worker_pids()[0], signal.SIGKILL)
-    thread.join(timeout=300)
+    thread.join(timeout=WAIT_SECONDS)
     assert isinstance(outcome.get("error"), ExecutorError), outcome
     assert "doomed: carrot episode 0 seed 0: the worker playing it died 1 times" in str(outcome["error"])
     assert "giving up after 0 retries" in str(outcome["error"])
@@ -137,16 +131,13 @@ def test_ctrl_c_stops_the_ray_workers_keeps_finished_episodes_and_the_run_resume
                     "runs: [{policy: spatialvla, checkpoint: tiny, methods: [greedy]}]\n")
     out = tmp_path / "out"
     rows = out / "spatialvla_tiny_greedy" / "episodes.jsonl"
-    # SIGINT raises KeyboardInterrupt even where the test runner was started with SIGINT ignored (a background job)
-    code = ("import signal, sys; signal.signal(signal.SIGINT, signal.default_int_handler); "
-            "from simpler_scale.sweep import main; "
-            f"sys.exit(main([{str(path)!r}, '--out', {str(out)!r}, '--executor', 'ray', '--workers', '2', "
-            "'--no-progress']))")
-    process = subprocess.Popen([sys.executable, "-c", code], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    process = start("simpler_scale.sweep", str(path), "--out", str(out), "--executor", "ray", "--workers", "2",
+                    "--no-progress")
     try:
-        wait_for(lambda: rows.exists() and rows.read_bytes().count(b"\n") >= 1)
+        wait_for(f"a finished episode in {rows}", lambda: rows.exists() and rows.read_bytes().count(b"\n") >= 1,
+                 process)
         process.send_signal(signal.SIGINT)
-        _, stderr = process.communicate(timeout=120)
+        _, stderr = process.communicate(timeout=WAIT_SECONDS)
     finally:
         process.kill()
     assert process.returncode == 130, stderr

@@ -8,7 +8,6 @@ import socket
 import subprocess
 import sys
 import textwrap
-import time
 from pathlib import Path
 
 import cv2
@@ -30,6 +29,7 @@ from simpler_scale.evaluation.recording import (
     read_entities,
     viewer_url,
 )
+from tests.evaluation.commands import wait_for
 
 STEPS = 9
 MODEL_EVERY = 3  # steps 0, 3, 6 call the model; the others are served from a queue (trace None)
@@ -282,6 +282,15 @@ def free_port() -> int:
         return probe.getsockname()[1]
 
 
+def saved_steps(path: Path) -> list[int]:
+    """The camera steps a Rerun server has saved to ``path`` so far (none while the file is absent or ends mid-way:
+    Rerun's reader then raises a RuntimeError)."""
+    try:
+        return [row["step"] for row in read_entities(path).get("camera/image", [])] if path.exists() else []
+    except RuntimeError:
+        return []
+
+
 def test_an_unreachable_viewer_falls_back_to_the_file(tmp_path, caplog):
     port = free_port()
     with pytest.raises(ConnectionError, match=str(port)):
@@ -302,15 +311,13 @@ def test_live_stream_reaches_a_running_rerun_viewer_server(tmp_path):
     server = subprocess.Popen([str(rerun_cli), "--port", str(port), "--save", str(received)],
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     try:
-        deadline = time.monotonic() + 30
-        while not recording.viewer_reachable(viewer_url(str(port)), timeout=0.2):
-            assert time.monotonic() < deadline and server.poll() is None, "the Rerun server did not start"
-            time.sleep(0.2)
+        wait_for(f"the Rerun server listening on port {port}",
+                 lambda: recording.viewer_reachable(viewer_url(str(port)), timeout=0.2), server)
         recorder = EpisodeRecorder(tmp_path / "file.rrd", connect=str(port), meta=META)
         for step in range(4):
             recorder.log_step(step, frames(1)[0], np.zeros(7), None, None, {"success": step == 3})
         recorder.finish({"success": True})
-        time.sleep(1.0)  # the server writes what it received asynchronously
+        wait_for(f"the four steps in {received}", lambda: saved_steps(received) == [0, 1, 2, 3], server)
     finally:
         os.killpg(server.pid, signal.SIGTERM)
         server.wait(timeout=30)

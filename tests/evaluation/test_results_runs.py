@@ -15,6 +15,7 @@ import pytest
 
 from simpler_scale.results.episodes import COLUMN_TYPES
 from simpler_scale.run import main
+from tests.evaluation.commands import WAIT_SECONDS, wait_for
 
 pytestmark = [pytest.mark.sim, pytest.mark.slow]  # two short runs: about a minute on two cores
 
@@ -42,12 +43,10 @@ def test_ctrl_c_during_a_recorded_episode_leaves_only_its_partial_file_and_resum
             "--record", "--out", str(out), "--no-progress"]
     recordings = out / "recordings" / "cube"
     process = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
-    deadline = time.monotonic() + 300
-    while not list(recordings.glob("*.rrd.partial")) and time.monotonic() < deadline and process.poll() is None:
-        time.sleep(0.1)
-    time.sleep(1.0)  # a few steps into the episode
+    wait_for(f"a recording being written in {recordings}", lambda: list(recordings.glob("*.rrd.partial")), process)
+    time.sleep(1.0)  # a few steps into the episode (which takes seconds, longer on a loaded machine)
     process.send_signal(signal.SIGINT)
-    _, stderr = process.communicate(timeout=120)
+    _, stderr = process.communicate(timeout=WAIT_SECONDS)
     assert process.returncode == 130, stderr
     finished = {json.loads(line)["episode_id"] for line in (out / "episodes.jsonl").read_text().splitlines()} \
         if (out / "episodes.jsonl").exists() else set()

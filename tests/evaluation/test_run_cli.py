@@ -129,7 +129,8 @@ def scripted_run(tmp_path_factory):
     """Two writers into one folder at once: the second is refused naming the first; every episode appears once."""
     out = tmp_path_factory.mktemp("scripted") / "run"
     first = _popen(out, "--episodes", "0:2")
-    wait_for(lambda: (out / "run.log").exists() and "invocation" in (out / "run.log").read_text(), first)
+    wait_for(f"the first writer's invocation in {out / 'run.log'}",
+             lambda: (out / "run.log").exists() and "invocation" in (out / "run.log").read_text(), first)
     second = run_cli(*SCRIPTED_CARROT, str(out), "--episodes", "0:2", "--no-progress", timeout=300)
     _, stderr = first.communicate(timeout=600)
     assert first.returncode == 0, stderr

@@ -16,8 +16,8 @@ import envs
 from simpler_scale.evaluation.config import resolve
 from simpler_scale.evaluation.run_folder import RunFolderError, RunLock, check_compatible, claim, covered_plan
 
-HOLD_LOCK = "import sys, time; from pathlib import Path; from simpler_scale.evaluation.run_folder import RunLock; " \
-            "lock = RunLock(Path(sys.argv[1])).acquire(); print('locked', flush=True); time.sleep(60)"
+HOLD_LOCK = "import signal, sys; from pathlib import Path; from simpler_scale.evaluation.run_folder import RunLock; " \
+            "lock = RunLock(Path(sys.argv[1])).acquire(); print('locked', flush=True); signal.pause()"
 
 
 def _holder(run_dir: Path) -> subprocess.Popen:

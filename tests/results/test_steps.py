@@ -23,6 +23,7 @@ from simpler_scale.evaluation.config import build_run_method, resolve
 from simpler_scale.results.episodes import ResultsStore
 from simpler_scale.results.folder import STEPS_FOLDER
 from simpler_scale.results.steps import STEPS_SCHEMA, TOKEN_COLUMNS, StepsStore, part_name, read_steps
+from tests.evaluation.commands import wait_for
 from tests.policies.test_methods_on_policies import observations
 
 EPISODE = {"policy": "spatialvla", "checkpoint": "tiny", "method": "scale", "task": "carrot", "episode_id": 3,
@@ -232,9 +233,7 @@ def test_a_real_run_killed_mid_way_resumes_with_every_step_once(tmp_path):
     args = [sys.executable, "-m", "simpler_scale.run", "--policy", "scripted", "--tasks", "cube", "--episodes", "0:3",
             "--out", str(out), "--no-progress"]
     process = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    deadline = time.monotonic() + 300
-    while not ResultsStore(out).rows() and time.monotonic() < deadline and process.poll() is None:
-        time.sleep(0.2)
+    wait_for(f"a finished episode in {out}", lambda: ResultsStore(out).rows(), process)
     os.killpg(process.pid, signal.SIGKILL)
     process.wait()
     finished = ResultsStore(out).rows()
