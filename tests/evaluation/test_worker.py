@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import functools
+
 import numpy as np
 import pytest
 
@@ -63,8 +65,10 @@ def assert_rows_equal(sequential, batched):
         assert [s.trace is None for s in alone.steps] == [s.trace is None for s in together.steps]
 
 
+@functools.cache
 def play_both_ways(policy: str, method: str, batch_size: int, task: str = "carrot"):
-    """The same specs played one at a time and as one batch, by one worker (so both share its envs)."""
+    """The same specs played one at a time and as one batch, by one worker (so both share its envs). Played once
+    per session: tests/results/test_steps.py compares the steps of the very runs the rows are compared on here."""
     config = {**resolve(policy), "checkpoint": "tiny" if policy != "scripted" else None, "method": method}
     identity = RunIdentity(policy, str(config["checkpoint"]), method, "test", "test")
     specs = [EpisodeSpec(task, episode_id, 0) for episode_id in range(batch_size)]
@@ -80,10 +84,13 @@ def play_both_ways(policy: str, method: str, batch_size: int, task: str = "carro
 
 @pytest.mark.sim
 @pytest.mark.slow
-@pytest.mark.parametrize("policy", ["spatialvla", "pi0fast"])
-@pytest.mark.parametrize("method", ["greedy", "scale", "sampling"])
-def test_a_batch_of_four_gives_the_rows_of_one_at_a_time(policy, method):
-    assert_rows_equal(*play_both_ways(policy, method, batch_size=4))
+@pytest.mark.parametrize(("policy", "method", "batch_size"), [
+    ("spatialvla", "greedy", 2), ("spatialvla", "scale", 2), ("spatialvla", "sampling", 2),
+    ("pi0fast", "greedy", 2), ("pi0fast", "scale", 4), ("pi0fast", "sampling", 2)])
+def test_a_batch_gives_the_rows_of_one_at_a_time(policy, method, batch_size):
+    """Every (backbone, method) batched; one of them at B = 4 (each played episode costs seconds: B = 4 everywhere
+    was most of the suite's time)."""
+    assert_rows_equal(*play_both_ways(policy, method, batch_size=batch_size))
 
 
 @pytest.mark.sim
