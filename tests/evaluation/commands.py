@@ -37,11 +37,11 @@ def wait_for(what: str, predicate, process: subprocess.Popen | None = None, seco
         if ended or time.monotonic() > deadline:
             if predicate():
                 return
-            cause = f"the process ended first (exit code {process.returncode})" if ended else f"{seconds:.0f} s passed"
+            cause = f"the process ended first (exit code {process.returncode})" if ended else f"{seconds:g} s passed"
             if process is not None and not ended:
                 process.kill()
             stderr = process.communicate()[1] if process is not None else ""
-            raise AssertionError(f"waited for {what}, but {cause}\n{stderr or ''}")
+            raise AssertionError("\n".join(filter(None, [f"waited for {what}, but {cause}", stderr])))
         time.sleep(0.2)
 
 
