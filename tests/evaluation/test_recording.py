@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import socket
@@ -319,7 +320,8 @@ def test_live_stream_reaches_a_running_rerun_viewer_server(tmp_path):
         recorder.finish({"success": True})
         wait_for(f"the four steps in {received}", lambda: saved_steps(received) == [0, 1, 2, 3], server)
     finally:
-        os.killpg(server.pid, signal.SIGTERM)
+        with contextlib.suppress(ProcessLookupError):  # a failed wait_for has killed it already
+            os.killpg(server.pid, signal.SIGTERM)
         server.wait(timeout=30)
     live = read_entities(received)
     assert [row["step"] for row in live["camera/image"]] == [0, 1, 2, 3]
