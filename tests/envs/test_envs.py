@@ -28,6 +28,7 @@ from envs.frames import (
 )
 from envs.vulkan import VulkanUnavailableError, explained_render_failures, install_hint
 from tests.conftest import REPO, shared_path
+from tests.evaluation.commands import assert_refuses_an_asset_dir_without_the_assets
 
 HOLD_OPEN = np.array([0, 0, 0, 0, 0, 0, 1.0])
 
@@ -360,12 +361,6 @@ def test_maniskill_warnings_go_through_logging_without_colours_and_harmless_ones
 
 @pytest.mark.sim
 def test_the_cli_refuses_an_explicit_asset_dir_without_the_assets(tmp_path):
-    (tmp_path / "empty").mkdir()
-    result = subprocess.run([sys.executable, "-m", "simpler_scale.run", "--policy", "scripted", "--tasks", "carrot",
-                             "--episodes", "0", "--out", str(tmp_path / "run"), "--no-progress"],
-                            env={**os.environ, "MS_ASSET_DIR": str(tmp_path / "empty")}, capture_output=True,
-                            text=True, timeout=300)
-    assert result.returncode == 2, result.stderr
-    errors = [line for line in result.stderr.splitlines() if line.startswith("error: ")]
-    assert len(errors) == 1 and f"MS_ASSET_DIR={tmp_path / 'empty'} lacks" in errors[0], result.stderr
-    assert "Traceback" not in result.stderr
+    assert_refuses_an_asset_dir_without_the_assets("simpler_scale.run", "--policy", "scripted", "--tasks", "carrot",
+                                                   "--episodes", "0", "--out", str(tmp_path / "run"),
+                                                   "--no-progress", empty=tmp_path / "empty")

@@ -6,6 +6,7 @@ episode that takes 15 s alone takes about three times that beside other work."""
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import time
@@ -19,6 +20,18 @@ def start(module: str, *args: str) -> subprocess.Popen:
     """``python -m <module> ARGS`` in the background, its output captured as text."""
     return subprocess.Popen([sys.executable, "-m", module, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
+
+
+def assert_refuses_an_asset_dir_without_the_assets(module: str, *args: str, empty: Path) -> None:
+    """``python -m <module> ARGS`` with ``MS_ASSET_DIR`` at the existing folder ``empty``: a user's mistake, so exit
+    code 2 and one error line naming it, no traceback."""
+    empty.mkdir()
+    result = subprocess.run([sys.executable, "-m", module, *args], env={**os.environ, "MS_ASSET_DIR": str(empty)},
+                            capture_output=True, text=True, timeout=WAIT_SECONDS)
+    assert result.returncode == 2, result.stderr
+    errors = [line for line in result.stderr.splitlines() if line.startswith("error: ")]
+    assert len(errors) == 1 and f"MS_ASSET_DIR={empty} lacks" in errors[0], result.stderr
+    assert "Traceback" not in result.stderr
 
 
 def rows(path: Path) -> list[dict]:

@@ -4,10 +4,7 @@
 from __future__ import annotations
 
 import contextlib
-import os
 import signal
-import subprocess
-import sys
 from pathlib import Path
 
 import pandas as pd
@@ -19,7 +16,12 @@ from simpler_scale.evaluation import grid
 from simpler_scale.evaluation.cli import claim_folders, take_folders
 from simpler_scale.evaluation.executors.queue import plan_work, replica_key, take_next
 from simpler_scale.results.episodes import ROW_COLUMNS
-from tests.evaluation.commands import rows, signal_after_first_episode, start
+from tests.evaluation.commands import (
+    assert_refuses_an_asset_dir_without_the_assets,
+    rows,
+    signal_after_first_episode,
+    start,
+)
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -200,15 +202,9 @@ SCRIPTED_SWEEP = {"name": "scripted", "tasks": ["carrot"], "episodes": "0:3",
 
 def test_an_asset_dir_without_the_assets_exits_2_with_one_line(tmp_path):
     """As ``run`` (tests/envs/test_envs.py): an explicit MS_ASSET_DIR that lacks the assets is a user's mistake."""
-    (tmp_path / "empty").mkdir()
-    result = subprocess.run([sys.executable, "-m", "simpler_scale.sweep", str(write_sweep(tmp_path, SCRIPTED_SWEEP)),
-                             "--out", str(tmp_path / "out"), "--no-progress"],
-                            env={**os.environ, "MS_ASSET_DIR": str(tmp_path / "empty")}, capture_output=True,
-                            text=True, timeout=300)
-    assert result.returncode == 2, result.stderr
-    errors = [line for line in result.stderr.splitlines() if line.startswith("error: ")]
-    assert len(errors) == 1 and f"MS_ASSET_DIR={tmp_path / 'empty'} lacks" in errors[0], result.stderr
-    assert "Traceback" not in result.stderr
+    assert_refuses_an_asset_dir_without_the_assets("simpler_scale.sweep", str(write_sweep(tmp_path, SCRIPTED_SWEEP)),
+                                                   "--out", str(tmp_path / "out"), "--no-progress",
+                                                   empty=tmp_path / "empty")
     assert not (tmp_path / "out" / "scripted_default_greedy" / "config.yaml").exists(), "no folder is claimed"
 
 
