@@ -23,7 +23,8 @@ from simpler_scale.evaluation.config import available_policies, build_config
 from simpler_scale.evaluation.executors.queue import RunJob
 from simpler_scale.evaluation.exits import EXIT_DONE
 from simpler_scale.evaluation.recording import DEFAULT_VIEWER_URL, viewer_reachable, viewer_url
-from simpler_scale.evaluation.run_folder import CONFIG_FILE, RUN_LOG
+from simpler_scale.evaluation.run_folder import RUN_LOG
+from simpler_scale.results.folder import CONFIG_FILE
 from simpler_scale.results.summary import summary_markdown, write_tables
 
 log = logging.getLogger("simpler_scale")

@@ -21,7 +21,7 @@ import sys
 from pathlib import Path
 
 from simpler_scale.analysis.sweep_tables import DELTAS_MARKDOWN, TABLE_MARKDOWN, TABLE_PNG, write_sweep_outputs
-from simpler_scale.evaluation.cli import ClaimedRuns, UsageError, run_command
+from simpler_scale.evaluation.cli import ClaimedRuns, UsageError, run_command, run_log_handler
 from simpler_scale.evaluation.executors.queue import RunJob
 from simpler_scale.evaluation.exits import EXIT_DONE
 from simpler_scale.evaluation.grid import PlannedRun, SweepFile, load_sweep, plan_runs
@@ -35,9 +35,7 @@ def _episode_log(job: RunJob) -> logging.Logger:
     """The run folder's own ``run.log``: the episode lines of that run, as ``run`` writes them."""
     episode_log = logging.getLogger(f"simpler_scale.sweep.{job.label}")
     episode_log.handlers.clear()
-    handler = logging.FileHandler(job.run_dir / RUN_LOG)
-    handler.setFormatter(logging.Formatter("%(asctime)s %(message)s"))
-    episode_log.addHandler(handler)
+    episode_log.addHandler(run_log_handler(job.run_dir / RUN_LOG))
     episode_log.setLevel(logging.INFO)
     return episode_log  # propagates to the console handler of "simpler_scale"
 

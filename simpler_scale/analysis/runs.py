@@ -16,7 +16,7 @@ import pandas as pd
 import yaml
 
 from simpler_scale.results.episodes import EPISODE_KEY, GROUP_COLUMNS, ResultsStore
-from simpler_scale.results.folder import EPISODES_FILE, PARQUET_FILE, STEPS_FOLDER
+from simpler_scale.results.folder import CONFIG_FILE, EPISODES_FILE, PARQUET_FILE, STEPS_FOLDER
 from simpler_scale.results.steps import read_steps
 
 ALL_TASKS = "all"  # the task label of a table's row pooled over every task
@@ -24,7 +24,6 @@ SCORE_COLUMNS = ("u_mean", "u_max", "gamma_mean", "p_max_mean")
 NEEDED_COLUMNS = (*GROUP_COLUMNS, *EPISODE_KEY, "success", *SCORE_COLUMNS)
 
 
-CONFIG_FILE = "config.yaml"  # the run folder's resolved configuration (written by the evaluation, not imported here)
 MIXED_SIMS_WARNING = ("runs on the CPU sim and the GPU sim are different benchmarks (the GPU sim's IK takes one "
                       "Levenberg–Marquardt step per action where the CPU sim's runs pinocchio to convergence): each "
                       "row is labelled with its sim, and rows of different sims are never pooled")

@@ -72,6 +72,13 @@ def run_command(body: Callable[[], int]) -> int:
         signal.signal(signal.SIGTERM, previous)
 
 
+def run_log_handler(path: Path) -> logging.Handler:
+    """A run folder's ``run.log``: each line timestamped."""
+    handler = logging.FileHandler(path)
+    handler.setFormatter(logging.Formatter("%(asctime)s %(message)s"))
+    return handler
+
+
 def setup_logging(run_log: Path | None = None) -> None:
     """The command's log: plain lines on stderr, and with ``run_log`` also that file, each line timestamped."""
     log.setLevel(logging.INFO)
@@ -82,9 +89,7 @@ def setup_logging(run_log: Path | None = None) -> None:
     console.setFormatter(logging.Formatter("%(message)s"))
     log.addHandler(console)
     if run_log is not None:
-        file = logging.FileHandler(run_log)
-        file.setFormatter(logging.Formatter("%(asctime)s %(message)s"))
-        log.addHandler(file)
+        log.addHandler(run_log_handler(run_log))
     log.propagate = False
 
 

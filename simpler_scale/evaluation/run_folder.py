@@ -22,10 +22,9 @@ from typing import Any
 import yaml
 
 from simpler_scale.evaluation.config import decisive_settings, settings_difference
-from simpler_scale.results.folder import FolderError, fsync_folder, write_atomically
+from simpler_scale.results.folder import CONFIG_FILE, FolderError, fsync_folder, write_atomically
 
 LOCK_FILE = ".lock"
-CONFIG_FILE = "config.yaml"
 RUN_LOG = "run.log"
 PLAN_KEYS = ("tasks", "episodes", "seeds")
 

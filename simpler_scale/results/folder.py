@@ -17,6 +17,7 @@ PARQUET_FILE = "episodes.parquet"
 SUMMARY_MARKDOWN = "summary.md"
 SUMMARY_CSV = "summary.csv"
 STEPS_FOLDER = "steps.parquet"
+CONFIG_FILE = "config.yaml"  # the resolved configuration, written by the evaluation's claim
 PROBE_FILE = ".simpler-scale-write-test"
 
 
