@@ -19,6 +19,7 @@ import torch
 
 from envs.assets import AssetDir, identify, missing_files, resolve_asset_dir
 from envs.frames import axis_angle_to_controller_euler, bridge_state, gripper_opening, pose_in_frame
+from envs.layouts import Layout, SetupTables
 from envs.tasks import Task, get_task
 from envs.vulkan import explained_render_failures
 from simpler_scale.core.types import Observation
@@ -81,7 +82,9 @@ class BridgeEnv:
         """The ManiSkill env itself (privileged access for tests, the benchmark and demonstrations)."""
         return self._env.unwrapped
 
-    def reset(self, episode_id: int, seed: int = 0) -> Observation:
+    def reset(self, episode_id: int, seed: int = 0, layout: Layout | None = None) -> Observation:
+        """Starts episode ``episode_id`` (one of the task's setups), or, with ``layout``, the same task with the
+        objects placed there instead (demonstrations; ``episode_id`` is then only the episode's label)."""
         if not isinstance(episode_id, int | np.integer) or not 0 <= episode_id < self.task.num_setups:
             raise ValueError(f"episode_id must be an int in 0..{self.task.num_setups - 1} for task "
                              f"{self.task.name!r}, got {episode_id!r}")
@@ -90,13 +93,32 @@ class BridgeEnv:
 
         started = time.perf_counter()
         self.send_robot_home()
-        raw, _ = self._env.reset(seed=int(seed), options={"episode_id": torch.tensor([int(episode_id)])})
+        if layout is None:
+            raw, _ = self._env.reset(seed=int(seed), options={"episode_id": torch.tensor([int(episode_id)])})
+        else:
+            raw = self._reset_to(layout, int(seed))
         self.episode_id, self.seed, self.steps_taken = int(episode_id), int(seed), 0
         self.instruction = self.unwrapped.get_language_instruction()[0]
         self.read_extents()
         observation = self._observation(self.host_state(raw))
         self.sim_seconds = time.perf_counter() - started
         return observation
+
+    def setup_tables(self) -> SetupTables:
+        """The task's own layout tables (which placement each episode id plays)."""
+        return SetupTables.of(self.unwrapped)
+
+    def _reset_to(self, layout: Layout, seed: int) -> dict:
+        """ManiSkill's reset with one-row layout tables in place of the task's, restored afterwards."""
+        env = self.unwrapped
+        tables = env.xyz_configs, env.quat_configs
+        env.xyz_configs = torch.as_tensor(layout.xyz[None], dtype=tables[0].dtype, device=tables[0].device)
+        env.quat_configs = torch.as_tensor(layout.quat[None], dtype=tables[1].dtype, device=tables[1].device)
+        try:
+            raw, _ = self._env.reset(seed=seed, options={"episode_id": torch.tensor([0])})
+        finally:
+            env.xyz_configs, env.quat_configs = tables
+        return raw
 
     def send_robot_home(self) -> None:
         """Puts the robot at its home pose, at rest and driven to stay there, before ManiSkill's reset.

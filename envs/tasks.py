@@ -58,6 +58,21 @@ def get_task(name: str) -> Task:
     raise UnknownTaskError(f"unknown task {name!r}; valid tasks: {valid}")
 
 
+def parse_tasks(value: str | list[str]) -> list[str]:
+    """Short names from ``"spoon,carrot"`` (short names or env ids, each task once) or ``"all"``."""
+    names = value.split(",") if isinstance(value, str) else value
+    names = [n.strip() for n in names if n.strip()]
+    if names == ["all"]:
+        return list(TASKS)
+    if not names:
+        raise ValueError(f"names no task; use short names or env ids ({', '.join(TASKS)}) or 'all'")
+    short = [get_task(n).name for n in names]  # UnknownTaskError (a ValueError) lists the valid tasks
+    repeated = sorted({n for n in short if short.count(n) > 1})
+    if repeated:
+        raise ValueError(f"names task {', '.join(repeated)} twice (short name and env id count as the same task)")
+    return short
+
+
 def parse_episodes(text: str, task: Task) -> list[int]:
     """Episode ids from ``"start:stop"`` (stop exclusive), ``"3,7,19"``, a single ``"5"``, or ``"all"``.
 

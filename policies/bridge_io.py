@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import numpy as np
-from transforms3d.euler import euler2axangle
+from transforms3d.axangles import axangle2mat
+from transforms3d.euler import euler2axangle, mat2euler
 
 
 def euler_to_axis_angle(rpy: np.ndarray) -> np.ndarray:
@@ -24,3 +25,14 @@ def to_env_action(raw: np.ndarray, action_scale: float = 1.0) -> np.ndarray:
         raise ValueError(f"a raw Bridge action is (7,), got {raw.shape}")
     return np.concatenate([raw[:3] * action_scale, euler_to_axis_angle(raw[3:6]) * action_scale,
                            [gripper_to_env(raw[6])]])
+
+
+def from_env_action(action: np.ndarray) -> np.ndarray:
+    """The inverse of ``to_env_action`` (scale 1): an env action → the Bridge label [xyz, rpy, openness 1 / 0]."""
+    action = np.asarray(action, dtype=np.float64)
+    if action.shape != (7,):
+        raise ValueError(f"an env action is (7,), got {action.shape}")
+    rotation = action[3:6]
+    angle = float(np.linalg.norm(rotation))
+    rpy = mat2euler(axangle2mat(rotation / angle, angle)) if angle > 0 else (0.0, 0.0, 0.0)
+    return np.concatenate([action[:3], rpy, [1.0 if action[6] > 0 else 0.0]])

@@ -1,8 +1,9 @@
 """The import direction of issue 17, read from the source with ``ast`` (nothing is imported, no simulator needed).
 
     core → torch, numpy            envs, policies → core (never each other)      results → core
-    evaluation → core, results, envs, policies      analysis → results (never torch)
-    entry points (run, sweep, compare, analyze, convert, bench) → anything; nothing imports them (bench may import bench)
+    evaluation, reference → core, results, envs, policies      analysis → results (never torch)
+    entry points (run, sweep, compare, analyze, convert, demos, train, bench) → anything; nothing imports them (bench
+    may import bench)
 
 Also: no import circle among the project's modules (module-level imports), and a function-local import of a
 non-stdlib module only where a comment on its line, or on the line above, says why it is deferred.
@@ -21,7 +22,8 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 ROOTS = ("simpler_scale", "envs", "policies")
-ENTRY_POINTS = {f"simpler_scale.{name}" for name in ("run", "sweep", "compare", "analyze", "convert", "bench")}
+ENTRY_POINTS = {f"simpler_scale.{name}" for name in ("run", "sweep", "compare", "analyze", "convert", "demos", "train",
+                                                     "bench")}
 MAY_IMPORT = {
     "simpler_scale": set(),  # the root package: importing any subpackage runs it
     "simpler_scale.core": {"simpler_scale.core"},
@@ -30,6 +32,8 @@ MAY_IMPORT = {
     "simpler_scale.results": {"simpler_scale.core", "simpler_scale.results"},
     "simpler_scale.evaluation": {"simpler_scale.core", "simpler_scale.results", "envs", "policies",
                                  "simpler_scale.evaluation"},
+    "simpler_scale.reference": {"simpler_scale.core", "simpler_scale.results", "envs", "policies",
+                                "simpler_scale.reference"},
     "simpler_scale.analysis": {"simpler_scale.results", "simpler_scale.analysis"},
 }
 """Layer → the project layers its modules may import (the root package ``simpler_scale`` may be imported by all)."""

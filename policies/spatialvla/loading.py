@@ -19,10 +19,16 @@ from policies.spatialvla.processing import DEFAULT_UNNORM_KEY, SpatialVLAProcess
 from policies.spatialvla.tiny import build_tiny_policy
 
 
+REFERENCE_FOLDER = Path(__file__).resolve().parent / "reference"
+REFERENCE_CHECKPOINTS = ("reference", "reference-zero-shot", "reference-fine-tuned")
+"""The reference VLA's shipped checkpoints (trained here by behaviour cloning: policies/spatialvla/reference/)."""
+
+
 def load(checkpoint: str | Path = DEFAULT_CHECKPOINT, device: str | torch.device = "cpu",
          dtype: torch.dtype | str | None = None, *, unnorm_key: str = DEFAULT_UNNORM_KEY) -> SpatialVLAPolicy:
-    """The SpatialVLA policy from a checkpoint folder, a Hub id (online), ``"tiny"`` (untrained, no files) or
-    ``"random-full"`` (the full-size architecture with random weights, for timing; bfloat16 unless ``dtype``)."""
+    """The SpatialVLA policy from a checkpoint folder, a Hub id (online), ``"tiny"`` (untrained, no files),
+    ``"random-full"`` (the full-size architecture with random weights, for timing; bfloat16 unless ``dtype``) or a
+    shipped reference checkpoint by name (``REFERENCE_CHECKPOINTS``)."""
     if str(checkpoint) == "random-full":
         return build_full_policy(device=device, dtype=resolve_dtype(dtype, "bfloat16"), unnorm_key=unnorm_key)
     if str(checkpoint) == "tiny":
@@ -32,7 +38,8 @@ def load(checkpoint: str | Path = DEFAULT_CHECKPOINT, device: str | torch.device
         weight_names(folder)
         SpatialVLAProcessor.from_folder(folder, bos_token_id=config.bos_token_id, unnorm_key=unnorm_key)
 
-    folder = resolve_checkpoint(checkpoint, validate_metadata)
+    named = str(checkpoint) in REFERENCE_CHECKPOINTS
+    folder = REFERENCE_FOLDER / str(checkpoint) if named else resolve_checkpoint(checkpoint, validate_metadata)
     config = read_config(folder)
     weight_files(folder)  # a folder without complete safetensors weights fails here, before anything is built
     processor = SpatialVLAProcessor.from_folder(folder, bos_token_id=config.bos_token_id, unnorm_key=unnorm_key)

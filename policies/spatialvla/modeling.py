@@ -33,7 +33,7 @@ from transformers import (
     ZoeDepthForDepthEstimation,
 )
 from transformers.initialization import no_init_weights
-from transformers.models.gemma2.modeling_gemma2 import repeat_kv
+from transformers.models.gemma2.modeling_gemma2 import eager_attention_forward, repeat_kv
 
 from policies.batching import Generation, LeftPadding
 from policies.checkpoints import CheckpointError, weight_files
@@ -63,8 +63,9 @@ def softcapped_attention(module: nn.Module, query: torch.Tensor, key: torch.Tens
     The eager kernel is the only one with Gemma2's tanh soft-cap; its six element-wise passes each allocate a fresh
     (B, heads, L, L) tensor, which at a batched 270-token prefill costs more than the arithmetic (~35% of the call).
     """
-    if dropout and module.training:
-        raise ValueError("softcapped_attention is for inference (no dropout)")
+    if torch.is_grad_enabled():  # training: autograd keeps the intermediate scores, which in-place passes overwrite
+        return eager_attention_forward(module, query, key, value, attention_mask, dropout=dropout, scaling=scaling,
+                                       softcap=softcap, **kwargs)
     groups = module.num_key_value_groups
     keys, values = repeat_kv(key, groups), repeat_kv(value, groups)
     scores = torch.matmul(query, keys.transpose(2, 3)).mul_(module.head_dim**-0.5 if scaling is None else scaling)
@@ -216,6 +217,39 @@ class SpatialVLAModel(nn.Module):
         # Without padding the mask would be all zeros: adding it to every (B, heads, L, L) score is pure cost.
         mask = padding.prefill_mask(embeddings.dtype) if padding.any else None
         return self._logits(embeddings, positions, mask, state.cache), state
+
+    def teacher_forced_logits(self, prompts: Sequence[torch.Tensor], image_features: torch.Tensor,
+                              action_ids: torch.Tensor) -> torch.Tensor:
+        """(B, A, V) logits for each of the (B, A) ``action_ids`` given the prompt and the ids before it, in one
+        pass: what ``prefill`` and A − 1 ``decode_step`` calls compute (same positions, the prompt bidirectional,
+        the actions causal), for training."""
+        prompts = [p.reshape(-1).to(self.device) for p in prompts]
+        lengths = torch.tensor([len(p) for p in prompts], device=self.device)
+        length, actions = int(lengths.max()), action_ids.shape[1]
+        padding, positions = LeftPadding.of(lengths, first_position=1)
+        input_ids = torch.stack([F.pad(p, (length - len(p), 0), value=self.config.text.pad_token_id or 0)
+                                 for p in prompts])
+        embeddings = self._embed(input_ids)
+        image_rows = (input_ids == self.config.image_token_index) & ~padding.padding
+        embeddings = embeddings.masked_scatter(image_rows.unsqueeze(-1), image_features.to(embeddings.dtype))
+        fed = action_ids[:, :-1].to(self.device)
+        embeddings = torch.cat([embeddings, self._embed(fed)], 1)
+        positions = torch.cat([positions, padding.next_positions[:, None] + torch.arange(actions - 1,
+                                                                                         device=self.device)], 1)
+        total = length + actions - 1
+        allowed = torch.zeros((len(prompts), total, total), dtype=torch.bool, device=self.device)
+        allowed[:, :, :length] = ~padding.padding[:, None, :]  # every row sees the real prompt ...
+        allowed[:, :length, length:] = False  # ... the prompt rows nothing after it ...
+        allowed[:, length:, length:] = torch.ones(actions - 1, actions - 1, dtype=torch.bool,
+                                                  device=self.device).tril()  # ... each action its predecessors
+        allowed |= torch.eye(total, dtype=torch.bool, device=self.device)  # a padding row attends to itself
+        blocked = torch.finfo(embeddings.dtype).min
+        mask = torch.where(allowed, 0.0, blocked).to(embeddings.dtype)[:, None]
+        scale = torch.tensor(self.config.text.hidden_size**0.5, dtype=embeddings.dtype)
+        output = self.language_model(inputs_embeds=embeddings * scale,
+                                     attention_mask={"full_attention": mask, "sliding_attention": mask},
+                                     position_ids=positions, use_cache=False, logits_to_keep=actions)
+        return output.logits
 
     def decode_step(self, token_ids: Sequence[int], state: Generation) -> torch.Tensor:
         """Feeds one chosen token per sample through the cache (attending to everything before it but the

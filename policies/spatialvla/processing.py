@@ -58,6 +58,18 @@ def bin_centres(edges: np.ndarray, index: np.ndarray) -> np.ndarray:
     return 0.5 * (edges[index] + edges[index + 1])
 
 
+def spherical(xyz: np.ndarray) -> np.ndarray:
+    """(T, 3) Cartesian → (3, T) θ (from +z), φ (atan2(y, x)), r: the coordinates the translation bins grid."""
+    x, y, z = xyz.T
+    return np.stack([np.arctan2(np.hypot(x, y), z), np.arctan2(y, x), np.sqrt(x * x + y * y + z * z)])
+
+
+def _bins(values: np.ndarray, edges: tuple[np.ndarray, ...]) -> tuple[np.ndarray, ...]:
+    """Per axis, the index of the bin holding each value (values beyond the edges go to the end bins)."""
+    return tuple(np.clip(np.searchsorted(e, v, side="right") - 1, 0, len(e) - 2) for e, v in zip(edges, values,
+                                                                                                  strict=True))
+
+
 class ActionTokenizer:
     """The factorised action vocabulary that follows ``<image>`` at the end of the LM vocabulary.
 
@@ -99,6 +111,21 @@ class ActionTokenizer:
         flat = np.clip(ids, block.start, block.stop - 1) - block.start
         return list(np.unravel_index(flat, shape))
 
+    def encode(self, actions: np.ndarray) -> np.ndarray:
+        """(T, 7) normalised actions → (3·T,) ids: the bin each value falls in (``decode`` gives its midpoint)."""
+        actions = np.asarray(actions, dtype=np.float64)
+        if actions.ndim != 2 or actions.shape[1] != ACTION_DIM:
+            raise ValueError(f"actions must be (T, {ACTION_DIM}), got {actions.shape}")
+        translation, rotation, gripper = self.slices
+        components = spherical(actions[:, :3]) if self.use_spherical else actions[:, :3].T
+        ids = np.stack([
+            translation.start + np.ravel_multi_index(_bins(components, self.translation_edges),
+                                                     self.translation_shape),
+            rotation.start + np.ravel_multi_index(_bins(actions[:, 3:6].T, self.rotation_edges), self.rotation_shape),
+            gripper.start + np.where(actions[:, 6] > 0.5, 1, 0),
+        ], 1)
+        return ids.reshape(-1)
+
     def decode(self, ids: np.ndarray) -> np.ndarray:
         """(3·T,) ids [trans, rot, grip]×T → (T, 7) normalised actions [xyz, roll/pitch/yaw, gripper]."""
         ids = np.asarray(ids, dtype=np.int64)
@@ -133,6 +160,11 @@ class ActionStatistics:
         if not q01.shape == q99.shape == mask.shape == (ACTION_DIM,):
             raise ValueError(f"action statistics must be {ACTION_DIM}-D, got q01 {q01.shape}, q99 {q99.shape}")
         return cls(q01, q99, mask)
+
+    def normalize(self, actions: np.ndarray) -> np.ndarray:
+        """The inverse of ``unnormalize`` on [q01, q99], clipped to [-1, 1] (training labels)."""
+        scaled = np.clip(2 * (actions - self.q01) / (self.q99 - self.q01) - 1, -1.0, 1.0)
+        return np.where(self.mask, scaled, actions)
 
     def unnormalize(self, actions: np.ndarray) -> np.ndarray:
         return np.where(self.mask, 0.5 * (actions + 1) * (self.q99 - self.q01) + self.q01, actions)
@@ -264,8 +296,12 @@ class SpatialVLAProcessor:
 
     def pixel_values(self, image: np.ndarray) -> torch.Tensor:
         """(1, 3, S, S) float32 in [0, 1], rescaled in float64 as transformers' image processor does, bf16-rounded."""
-        rescaled = (self.resize(image).astype(np.float64) * self.rescale_factor).astype(np.float32)
-        return round_to_bfloat16(torch.from_numpy(rescaled.transpose(2, 0, 1).copy()).unsqueeze(0))
+        return self.pixels_of_resized(self.resize(image)[None])
+
+    def pixels_of_resized(self, images: np.ndarray) -> torch.Tensor:
+        """(B, S, S, 3) uint8 images already at the model's size (stored demonstrations) → (B, 3, S, S)."""
+        rescaled = (images.astype(np.float64) * self.rescale_factor).astype(np.float32)
+        return round_to_bfloat16(torch.from_numpy(rescaled.transpose(0, 3, 1, 2).copy()))
 
     def prompt_ids(self, instruction: str) -> torch.Tensor:
         if not isinstance(instruction, str) or not instruction.strip():

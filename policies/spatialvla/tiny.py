@@ -66,9 +66,11 @@ def tiny_tokenizer() -> Tokenizer:
     return tokenizer
 
 
-def tiny_config_dict(vocab_size: int, image_token_index: int) -> dict:
-    """The tiny model's config.json contents; parsed by the same reader as real checkpoints."""
-    return {
+def tiny_config_dict(vocab_size: int, image_token_index: int, vision: dict | None = None,
+                     text: dict | None = None) -> dict:
+    """The tiny model's config.json contents; parsed by the same reader as real checkpoints. ``vision`` / ``text``
+    override sub-config fields (the reference VLA's sizes)."""
+    config = {
         "model_type": "spatialvla",
         "image_token_index": image_token_index,
         "action_token_begin_idx": image_token_index + 1,
@@ -90,22 +92,37 @@ def tiny_config_dict(vocab_size: int, image_token_index: int) -> dict:
             "pad_token_id": 0,
         },
     }
+    config["vision_config"].update(vision or {})
+    config["text_config"].update(text or {})
+    config["projection_dim"] = config["text_config"]["hidden_size"]
+    return config
 
 
-def tiny_processor(tokenizer: Tokenizer, unnorm_key: str = DEFAULT_UNNORM_KEY) -> SpatialVLAProcessor:
-    bin_policy = {
-        factor: {axis: gaussian_bin_edges(axis, NUM_BINS[factor][axis], *ILLUSTRATIVE_GAUSSIANS[axis]).tolist()
-                 for axis in axes}
-        for factor, axes in (("translation", TRANSLATION_AXES), ("rotation", ROTATION_AXES))
-    }
+def processor_configs(bin_policy: dict, statistics: dict, image_size: int = 224, patch_size: int = 14,
+                      unnorm_key: str = DEFAULT_UNNORM_KEY) -> tuple[dict, dict]:
+    """processor_config.json and preprocessor_config.json contents for these bins and action statistics."""
     processor_config = {
         "action_chunk_size": 4,
         "action_config": {"num_bins": NUM_BINS, "use_spherical": True},
         "bin_policy": bin_policy,
-        "statistics": {DEFAULT_UNNORM_KEY: {"action": BRIDGE_ACTION_STATISTICS}},
-        "intrinsic_config": {DEFAULT_UNNORM_KEY: BRIDGE_CAMERA, DEFAULT_INTRINSICS_KEY: BRIDGE_CAMERA},
+        "statistics": {unnorm_key: {"action": statistics}},
+        "intrinsic_config": {unnorm_key: BRIDGE_CAMERA, DEFAULT_INTRINSICS_KEY: BRIDGE_CAMERA},
     }
-    image_config = {"size": {"height": 224, "width": 224}, "image_seq_length": 256, "rescale_factor": 1 / 255}
+    image_config = {"size": {"height": image_size, "width": image_size},
+                    "image_seq_length": (image_size // patch_size) ** 2, "rescale_factor": 1 / 255}
+    return processor_config, image_config
+
+
+def gaussian_bin_policy(gaussians: dict[str, tuple[float, float]]) -> dict:
+    """The translation and rotation bin edges for per-axis (mu, sigma)."""
+    return {factor: {axis: gaussian_bin_edges(axis, NUM_BINS[factor][axis], *gaussians[axis]).tolist()
+                     for axis in axes}
+            for factor, axes in (("translation", TRANSLATION_AXES), ("rotation", ROTATION_AXES))}
+
+
+def tiny_processor(tokenizer: Tokenizer, unnorm_key: str = DEFAULT_UNNORM_KEY) -> SpatialVLAProcessor:
+    processor_config, image_config = processor_configs(gaussian_bin_policy(ILLUSTRATIVE_GAUSSIANS),
+                                                       BRIDGE_ACTION_STATISTICS, unnorm_key=unnorm_key)
     return SpatialVLAProcessor.from_parts(tokenizer, processor_config, image_config, bos_token_id=2,
                                           unnorm_key=unnorm_key)
 

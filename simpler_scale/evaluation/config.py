@@ -23,7 +23,7 @@ import yaml
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from envs.bridge import backend_problem
-from envs.tasks import TASKS, get_task, parse_episodes
+from envs.tasks import get_task, parse_episodes, parse_tasks
 from simpler_scale.core.methods import DecodingMethod, MethodError, build_method, method_class, method_parameters
 
 FREE_FORM = ("policy_options", "checkpoint_aliases")
@@ -139,19 +139,9 @@ class RunConfig(_Section):
     @field_validator("tasks", mode="before")
     @classmethod
     def _task_names(cls, value: Any) -> list[str]:
-        names = value.split(",") if isinstance(value, str) else value
-        if not isinstance(names, list) or not all(isinstance(n, str) for n in names):
+        if not isinstance(value, str) and not (isinstance(value, list) and all(isinstance(n, str) for n in value)):
             raise ValueError("takes task names")
-        names = [n.strip() for n in names if n.strip()]
-        if names == ["all"]:
-            return list(TASKS)
-        if not names:
-            raise ValueError(f"names no task; use short names or env ids ({', '.join(TASKS)}) or 'all'")
-        short = [get_task(n).name for n in names]  # UnknownTaskError (a ValueError) lists the valid tasks
-        repeated = sorted({n for n in short if short.count(n) > 1})
-        if repeated:
-            raise ValueError(f"names task {', '.join(repeated)} twice (short name and env id count as the same task)")
-        return short
+        return parse_tasks(value)
 
     @field_validator("episodes", mode="before")
     @classmethod

@@ -1,0 +1,70 @@
+"""Expert demonstrations for the reference VLA: ``python -m simpler_scale.demos --out DIR [--tasks all]
+[--episodes 80] [--noise 0.4] [--noise-share 0.3] [--image-size 112] [--seed 0] [--workers 2]``.
+
+The scripted expert on held-out layouts with translation noise, its corrective labels recorded
+(``simpler_scale.reference.demos``); Parquet shards + statistics in DIR (``simpler_scale.reference.dataset``). Rerun
+the same command to resume: finished shards are kept. Exit code 2 with one line for bad settings or a folder made
+with other settings; 130 on Ctrl-C (the shards written so far stay).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from tqdm import tqdm
+
+from envs.tasks import parse_tasks
+from simpler_scale.evaluation.exits import EXIT_DONE, EXIT_INTERRUPTED, EXIT_USAGE, error_line
+from simpler_scale.reference.dataset import DatasetError
+from simpler_scale.reference.demos import DemoSettings, check_resumable, generate, pending
+from simpler_scale.results.folder import FolderError, prepare_folder
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m simpler_scale.demos", description=__doc__.split("\n")[0])
+    parser.add_argument("--out", type=Path, required=True, help="the dataset folder (created, or resumed)")
+    parser.add_argument("--tasks", default="all", help="spoon,carrot,cube,eggplant or all (default)")
+    parser.add_argument("--episodes", type=int, default=80, help="demonstrations per task (default 80)")
+    parser.add_argument("--noise", type=float, default=0.4, help="translation noise σ / the expert's largest step")
+    parser.add_argument("--noise-share", type=float, default=0.3, help="share of the steps with noise (default 0.3)")
+    parser.add_argument("--image-size", type=int, default=112, help="stored image side, as the policy sees it")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the layouts and the noise (default 0)")
+    parser.add_argument("--workers", type=int, default=2, help="env processes (default 2)")
+    parser.add_argument("--no-progress", action="store_true", help="log lines only, no progress bar")
+    args = parser.parse_args(argv)
+    for name, minimum in (("episodes", 1), ("image_size", 14), ("workers", 1), ("seed", 0)):
+        if getattr(args, name) < minimum:
+            parser.error(f"--{name.replace('_', '-')} must be >= {minimum}, got {getattr(args, name)}")
+    if args.noise < 0 or not 0 <= args.noise_share <= 1:
+        parser.error(f"--noise must be >= 0 and --noise-share in [0, 1], got {args.noise}, {args.noise_share}")
+    try:
+        settings = DemoSettings(tuple(parse_tasks(args.tasks)), args.episodes, args.noise, args.noise_share, args.image_size,
+                                args.seed)
+        out = prepare_folder(args.out)
+        check_resumable(out, settings)
+        todo = pending(out, settings)
+        done = len(settings.shards()) - len(todo)
+        print(f"{len(todo)} of {len(settings.shards())} shards to make in {out}" + (f" ({done} kept)" if done else ""),
+              file=sys.stderr)
+        kept = frames = 0
+        with tqdm(total=len(todo), unit="shard", disable=args.no_progress, file=sys.stderr) as bar:
+            for task, shard, shard_kept, shard_frames in generate(out, settings, args.workers):
+                kept, frames = kept + shard_kept, frames + shard_frames
+                bar.set_postfix(demos=kept, frames=frames)
+                bar.update()
+                if args.no_progress:
+                    print(f"{task} shard {shard}: {shard_kept} demos kept, {shard_frames} frames", file=sys.stderr)
+    except (ValueError, DatasetError, FolderError) as error:
+        print(error_line(error), file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("interrupted: the shards written so far are kept; rerun the command to resume", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    print(f"wrote {out}: {kept} demonstrations, {frames} frames made now", file=sys.stderr)
+    return EXIT_DONE
+
+
+if __name__ == "__main__":
+    sys.exit(main())

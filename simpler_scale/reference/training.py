@@ -1,0 +1,278 @@
+"""Behaviour cloning of the SpatialVLA architecture on the expert's demonstrations, on a CPU.
+
+The model is the port itself (``policies.spatialvla``: SigLIP → projector → Gemma2, the factorised spatial action
+vocabulary), at a size chosen for 2 cores (``ModelSize``). Its tokenisation is the real one: q01/q99 statistics of
+the training frames normalise the actions, the translation is taken to spherical coordinates, and every axis gets
+equal-probability bins of a Gaussian fitted to the normalised data (SpatialVLA's recipe), written into the
+processor config. The loss is next-token cross-entropy on the 12 action tokens (a 4-step chunk of
+[translation, rotation, gripper]) given the image and instruction, computed in one teacher-forced pass that equals
+the policy's own prefill + decoding (tested). Fine-tuning (``--init``) keeps the initial checkpoint's tokenisation,
+so its tokens keep their meaning.
+
+OUT holds the checkpoint in the official layout (readable by ``policies.spatialvla.load``), ``train_log.jsonl``
+(one line per logged step) and ``train_state/`` (weights, AdamW moments and position, safetensors and JSON: no
+pickle), from which an interrupted run resumes exactly: batches are a function of (seed, step) alone.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from safetensors.torch import load_file, save_file
+
+from policies.spatialvla.configuration import SpatialVLAConfig
+from policies.spatialvla.loading import load
+from policies.spatialvla.modeling import SpatialVLAModel, build_model
+from policies.spatialvla.processing import (
+    ACTION_TOKEN,
+    IMAGE_TOKEN,
+    ROTATION_AXES,
+    TRANSLATION_AXES,
+    ActionStatistics,
+    SpatialVLAProcessor,
+    spherical,
+)
+from policies.spatialvla.saving import write_checkpoint
+from policies.spatialvla.tiny import (
+    draw_weights,
+    gaussian_bin_policy,
+    processor_configs,
+    tiny_config_dict,
+    tiny_tokenizer,
+)
+from simpler_scale.reference.dataset import DatasetError, Frames, action_statistics, read_frames
+from simpler_scale.results.folder import write_atomically
+
+STATE = "train_state"
+LOG = "train_log.jsonl"
+CHECKPOINT_FILES = ("config.json", "model.safetensors", "tokenizer.json", "processor_config.json",
+                    "preprocessor_config.json")
+
+
+@dataclass(frozen=True)
+class ModelSize:
+    """The issue's cheapest measured row: 112 px / 14 → 64 image tokens, SigLIP 64 × 4, Gemma2 128 × 2 (~13.5 ms
+    per training sample on 2 cores)."""
+
+    image_size: int = 112
+    patch_size: int = 14
+    vision_width: int = 64
+    vision_layers: int = 4
+    text_width: int = 128
+    text_layers: int = 2
+
+    def vision(self) -> dict:
+        return {"image_size": self.image_size, "patch_size": self.patch_size, "hidden_size": self.vision_width,
+                "intermediate_size": 4 * self.vision_width, "num_hidden_layers": self.vision_layers,
+                "num_attention_heads": max(1, self.vision_width // 16)}
+
+    def text(self) -> dict:
+        heads = max(1, self.text_width // 32)
+        return {"hidden_size": self.text_width, "intermediate_size": 4 * self.text_width,
+                "num_hidden_layers": self.text_layers, "num_attention_heads": heads,
+                "num_key_value_heads": max(1, heads // 2), "head_dim": 32, "query_pre_attn_scalar": 32}
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    """What decides the result (recorded in train_state/state.json; a resume must match)."""
+
+    data: str
+    tasks: tuple[str, ...] | None  # None: every task of the dataset
+    steps: int
+    batch_size: int = 16
+    learning_rate: float = 1e-3
+    warmup: int = 100
+    weight_decay: float = 0.01
+    seed: int = 0
+    init: str | None = None  # a checkpoint to fine-tune (keeps its tokenisation)
+    size: ModelSize = field(default_factory=ModelSize)
+
+
+class TrainingError(ValueError):
+    """Settings or folders training cannot use (exit code 2)."""
+
+
+@dataclass
+class Model:
+    """A trainable SpatialVLA and the files that describe it."""
+
+    model: SpatialVLAModel
+    processor: SpatialVLAProcessor
+    config: dict
+    processor_config: dict
+    image_config: dict
+
+
+def fit_gaussians(normalized: np.ndarray) -> dict[str, tuple[float, float]]:
+    """Per bin axis, the (mu, sigma) of the normalised actions (translation in spherical coordinates)."""
+    values = dict(zip(TRANSLATION_AXES, spherical(normalized[:, :3]), strict=True))
+    values |= dict(zip(ROTATION_AXES, normalized[:, 3:6].T, strict=True))
+    return {axis: (float(np.mean(v)), max(float(np.std(v)), 1e-3)) for axis, v in values.items()}
+
+
+def new_model(frames: Frames, size: ModelSize, seed: int) -> Model:
+    """A freshly initialised model whose tokenisation is fitted to ``frames``."""
+    statistics = action_statistics(frames.actions)
+    normalized = ActionStatistics.from_dict(statistics).normalize(frames.actions.astype(np.float64))
+    processor_config, image_config = processor_configs(gaussian_bin_policy(fit_gaussians(normalized)), statistics,
+                                                       size.image_size, size.patch_size)
+    tokenizer = tiny_tokenizer()
+    config = tiny_config_dict(tokenizer.get_vocab_size(), tokenizer.token_to_id(IMAGE_TOKEN), size.vision(),
+                              size.text())
+    model = build_model(SpatialVLAConfig.from_dict(config), "cpu", torch.float32)
+    draw_weights(model, seed)
+    processor = SpatialVLAProcessor.from_parts(tokenizer, processor_config, image_config, bos_token_id=2)
+    assert processor.tokenizer.token_to_id(ACTION_TOKEN.format(0)) == model.config.action_token_begin_idx
+    return Model(model, processor, config, processor_config, image_config)
+
+
+def initial_model(folder: Path) -> Model:
+    """A checkpoint folder's model and files, to train further."""
+    policy = load(folder, dtype="float32")
+    read = {name: json.loads((Path(folder) / name).read_text())
+            for name in ("config.json", "processor_config.json", "preprocessor_config.json")}
+    return Model(policy.model, policy.processor, read["config.json"], read["processor_config.json"],
+                 read["preprocessor_config.json"])
+
+
+def token_labels(frames: Frames, processor: SpatialVLAProcessor) -> torch.Tensor:
+    """(N, 12) ids of each frame's 4-step chunk of labels."""
+    chunks = frames.chunk_labels(processor.chunk_size).astype(np.float64)
+    normalized = processor.statistics.normalize(chunks)
+    tokenizer = processor.action_tokenizer
+    return torch.from_numpy(np.stack([tokenizer.encode(chunk) for chunk in normalized]))
+
+
+def batch_indices(count: int, batch_size: int, seed: int, step: int) -> np.ndarray:
+    """The frames of training step ``step``: epochs of seeded permutations, so a resume draws the same batches."""
+    per_epoch = count // batch_size
+    epoch, offset = divmod(step, per_epoch)
+    order = np.random.default_rng((seed, epoch)).permutation(count)
+    return order[offset * batch_size:(offset + 1) * batch_size]
+
+
+def learning_rate(settings: TrainSettings, step: int) -> float:
+    """Linear warm-up, then a cosine decay to a tenth."""
+    if step < settings.warmup:
+        return settings.learning_rate * (step + 1) / settings.warmup
+    progress = (step - settings.warmup) / max(1, settings.steps - settings.warmup)
+    return settings.learning_rate * (0.1 + 0.45 * (1 + math.cos(math.pi * min(progress, 1.0))))
+
+
+def loss_and_accuracy(model: SpatialVLAModel, processor: SpatialVLAProcessor, images: np.ndarray,
+                      prompts: list[torch.Tensor], labels: torch.Tensor) -> tuple[torch.Tensor, float]:
+    features = model.image_features(processor.pixels_of_resized(images), processor.intrinsic)
+    logits = model.teacher_forced_logits(prompts, features, labels)
+    loss = F.cross_entropy(logits.flatten(0, 1).float(), labels.flatten())
+    accuracy = float((logits.argmax(-1) == labels).float().mean())
+    return loss, accuracy
+
+
+def save_state(folder: Path, model: SpatialVLAModel, optimizer: torch.optim.Optimizer, settings: TrainSettings,
+               step: int) -> None:
+    """Weights, AdamW moments and the step, each file atomically, state.json last (it names the step)."""
+    folder.mkdir(parents=True, exist_ok=True)
+    weights = {name: tensor.detach().contiguous() for name, tensor in model.state_dict().items()}
+    write_atomically(folder / "model.safetensors", lambda temp: save_file(weights, str(temp)))
+    optimizer_state = optimizer.state_dict()
+    moments = {f"{index}.{key}": value for index, state in optimizer_state["state"].items()
+               for key, value in state.items()}
+    write_atomically(folder / "optimizer.safetensors", lambda temp: save_file(moments, str(temp)))
+    state = {"step": step, "settings": settings_record(settings), "param_groups": optimizer_state["param_groups"]}
+    write_atomically(folder / "state.json", lambda temp: temp.write_text(json.dumps(state, indent=1) + "\n"))
+
+
+def settings_record(settings: TrainSettings) -> dict:
+    record = asdict(settings)
+    record["tasks"] = None if settings.tasks is None else list(settings.tasks)
+    return record
+
+
+def restore_state(folder: Path, model: SpatialVLAModel, optimizer: torch.optim.Optimizer,
+                  settings: TrainSettings) -> int:
+    """The step to continue from (0 without a saved state); refuses a state made with other settings."""
+    path = folder / "state.json"
+    if not path.exists():
+        return 0
+    state = json.loads(path.read_text())
+    recorded = state["settings"]
+    if {k: v for k, v in recorded.items() if k != "steps"} != {k: v for k, v in settings_record(settings).items()
+                                                              if k != "steps"}:
+        changed = sorted(k for k, v in settings_record(settings).items() if recorded.get(k) != v and k != "steps")
+        raise TrainingError(f"{folder.parent} holds a training run with other settings ({', '.join(changed)} "
+                            f"differ); use another --out or the same settings")
+    model.load_state_dict(load_file(str(folder / "model.safetensors")))
+    moments = load_file(str(folder / "optimizer.safetensors"))
+    per_parameter: dict[int, dict] = {}
+    for name, value in moments.items():
+        index, key = name.split(".", 1)
+        per_parameter.setdefault(int(index), {})[key] = value
+    optimizer.load_state_dict({"state": per_parameter, "param_groups": state["param_groups"]})
+    return int(state["step"])
+
+
+def export(out: Path, trained: Model) -> None:
+    """The official checkpoint files in OUT, each replaced atomically (written to a scratch folder first)."""
+    scratch = out / ".export"
+    write_checkpoint(scratch, trained.model, trained.config, trained.processor_config, trained.image_config,
+                     trained.processor.tokenizer)
+    for name in CHECKPOINT_FILES:
+        with open(scratch / name, "rb") as handle:
+            os.fsync(handle.fileno())
+        os.replace(scratch / name, out / name)
+    scratch.rmdir()
+
+
+def train(out: Path, settings: TrainSettings, on_step: Callable[[dict], None] = lambda record: None,
+          log_every: int = 10, save_every: int = 200) -> Model:
+    """Trains (or resumes) into ``out``; ``on_step`` gets each logged record (step, loss, accuracy, lr, seconds)."""
+    torch.manual_seed(settings.seed)
+    frames = read_frames(Path(settings.data), list(settings.tasks) if settings.tasks else None)
+    trained = initial_model(Path(settings.init)) if settings.init else new_model(frames, settings.size, settings.seed)
+    processor, model = trained.processor, trained.model
+    if frames.images.shape[1] != processor.image_size:
+        raise DatasetError(f"{settings.data} stores {frames.images.shape[1]} px images, the model takes "
+                           f"{processor.image_size} px; make the demonstrations with --image-size "
+                           f"{processor.image_size}")
+    if len(frames) < settings.batch_size:
+        raise DatasetError(f"{settings.data} has {len(frames)} frames, fewer than one batch of {settings.batch_size}")
+    labels = token_labels(frames, processor)
+    prompts = {text: processor.prompt_ids(text) for text in set(frames.instructions)}
+    model.train().requires_grad_(True)
+    optimizer = torch.optim.AdamW(model.parameters(), lr=settings.learning_rate, weight_decay=settings.weight_decay)
+    out.mkdir(parents=True, exist_ok=True)
+    step = restore_state(out / STATE, model, optimizer, settings)
+    started = time.perf_counter()
+    with open(out / LOG, "a") as log:
+        while step < settings.steps:
+            index = batch_indices(len(frames), settings.batch_size, settings.seed, step)
+            for group in optimizer.param_groups:
+                group["lr"] = learning_rate(settings, step)
+            loss, accuracy = loss_and_accuracy(model, processor, frames.images[index],
+                                               [prompts[text] for text in frames.instructions[index]], labels[index])
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+            optimizer.step()
+            step += 1
+            if step % log_every == 0 or step == settings.steps:
+                record = {"step": step, "loss": round(float(loss), 5), "token_accuracy": round(accuracy, 4),
+                          "lr": optimizer.param_groups[0]["lr"], "seconds": round(time.perf_counter() - started, 1)}
+                log.write(json.dumps(record) + "\n")
+                log.flush()
+                on_step(record)
+            if step % save_every == 0 or step == settings.steps:
+                save_state(out / STATE, model, optimizer, settings, step)
+    model.eval().requires_grad_(False)
+    export(out, trained)
+    return trained

@@ -1,0 +1,76 @@
+"""Train the reference VLA: ``python -m simpler_scale.train --data DIR --out CKPT [--steps 3000] [--tasks all]
+[--init CKPT] [--batch-size 16] [--lr 1e-3] [--seed 0]``.
+
+Behaviour cloning of the SpatialVLA architecture on a ``simpler_scale.demos`` folder, on the CPU
+(``simpler_scale.reference.training``). CKPT becomes a checkpoint folder in the official layout (``--policy
+spatialvla --checkpoint CKPT``), with ``train_log.jsonl`` and a resumable ``train_state/``: rerun the same command
+to continue an interrupted run, or with a larger ``--steps`` to train further. Exit code 2 with one line for bad
+settings; 130 on Ctrl-C (the last saved state stays).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from envs.tasks import parse_tasks
+from policies.checkpoints import CheckpointError
+from simpler_scale.evaluation.exits import EXIT_DONE, EXIT_INTERRUPTED, EXIT_USAGE, error_line
+from simpler_scale.reference.dataset import DatasetError
+from simpler_scale.reference.training import STATE, TrainingError, TrainSettings, train
+from simpler_scale.results.folder import FolderError, prepare_folder
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m simpler_scale.train", description=__doc__.split("\n")[0])
+    parser.add_argument("--data", type=Path, required=True, help="a demonstration folder (python -m simpler_scale.demos)")
+    parser.add_argument("--out", type=Path, required=True, help="the checkpoint folder (created, or resumed)")
+    parser.add_argument("--steps", type=int, default=3000, help="optimizer steps in all (default 3000)")
+    parser.add_argument("--tasks", default="all", help="the dataset's tasks to train on (default all)")
+    parser.add_argument("--init", type=Path, default=None, help="a checkpoint to fine-tune (keeps its tokenisation)")
+    parser.add_argument("--batch-size", type=int, default=16)
+    parser.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (AdamW, warm-up then cosine)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the initial weights and the batches")
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
+    parser.add_argument("--no-progress", action="store_true", help="log lines only, no progress bar")
+    args = parser.parse_args(argv)
+    for name, minimum in (("steps", 1), ("batch_size", 1), ("seed", 0)):
+        if getattr(args, name) < minimum:
+            parser.error(f"--{name.replace('_', '-')} must be >= {minimum}, got {getattr(args, name)}")
+    if not args.lr > 0:
+        parser.error(f"--lr must be > 0, got {args.lr}")
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    try:
+        tasks = None if args.tasks == "all" else tuple(parse_tasks(args.tasks))
+        settings = TrainSettings(str(args.data.resolve()), tasks, args.steps, args.batch_size, args.lr,
+                                 seed=args.seed, init=str(args.init.resolve()) if args.init else None)
+        out = prepare_folder(args.out)
+        resumed = (out / STATE / "state.json").exists()
+        with tqdm(total=args.steps, unit="step", disable=args.no_progress, file=sys.stderr) as bar:
+            def progress(record: dict) -> None:
+                bar.n = record["step"]
+                bar.set_postfix(loss=record["loss"], acc=record["token_accuracy"])
+                if args.no_progress:
+                    print(f"step {record['step']}: loss {record['loss']:.4f}, token accuracy "
+                          f"{record['token_accuracy']:.3f}", file=sys.stderr)
+
+            if resumed:
+                print(f"resuming the training in {out}", file=sys.stderr)
+            train(out, settings, progress)
+    except (DatasetError, TrainingError, FolderError, CheckpointError, ValueError) as error:
+        print(error_line(error), file=sys.stderr)
+        return EXIT_USAGE
+    except KeyboardInterrupt:
+        print("interrupted: rerun the command to resume from the last saved state", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    print(f"wrote {out} (--policy spatialvla --checkpoint {out})", file=sys.stderr)
+    return EXIT_DONE
+
+
+if __name__ == "__main__":
+    sys.exit(main())
