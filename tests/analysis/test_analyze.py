@@ -166,13 +166,10 @@ def test_usage_errors_exit_2_with_one_message(tmp_path, capsys):
 
 @pytest.mark.sim
 @pytest.mark.slow
-def test_a_real_tiny_run_writes_its_steps_and_analyzes(tmp_path):
-    """The README's job end to end: tiny SpatialVLA, SCALE, carrot episodes 0 and 1, then the analysis."""
-    run = tmp_path / "run"
-    result = subprocess.run([sys.executable, "-m", "simpler_scale.run", "--policy", "spatialvla", "--checkpoint",
-                             "tiny", "--method", "scale", "--tasks", "carrot", "--episodes", "0:2", "--out", str(run),
-                             "--no-progress"], capture_output=True, text=True, timeout=600)
-    assert result.returncode == 0, result.stderr
+def test_a_real_tiny_run_writes_its_steps_and_analyzes(demo_run, tmp_path):
+    """The README's job end to end (the session's ``demo_run``: tiny SpatialVLA, SCALE, carrot episodes 0 and 1),
+    then the analysis."""
+    run, out = demo_run, tmp_path / "analysis"
     steps, episodes = pd.read_parquet(run / "steps.parquet"), pd.read_parquet(run / "episodes.parquet")
     assert len(steps) == 120 and not steps.duplicated(["task", "episode_id", "seed", "step"]).any()
     assert steps["model_call"].all()  # SpatialVLA: one model call per control step
@@ -183,8 +180,8 @@ def test_a_real_tiny_run_writes_its_steps_and_analyzes(tmp_path):
         active = np.concatenate([p[a] for p, a in zip(mine["token_p_max"], mine["token_active"], strict=True)])
         assert len(active) == 3 * 60 and active.mean() == pytest.approx(row.p_max_mean)
         assert bool(mine["success"].iloc[-1]) == row.success
-    analysis = subprocess.run([sys.executable, "-m", "simpler_scale.analyze", str(run)], capture_output=True,
-                              text=True, timeout=300)
+    analysis = subprocess.run([sys.executable, "-m", "simpler_scale.analyze", str(run), "--out", str(out)],
+                              capture_output=True, text=True, timeout=300)
     assert analysis.returncode == 0, analysis.stderr
     assert "run: 2 episodes" in analysis.stdout
-    assert (run / "analysis" / "analysis.md").exists() and (run / "analysis" / "uncertainty_over_time.png").exists()
+    assert (out / "analysis.md").exists() and (out / "uncertainty_over_time.png").exists()

@@ -55,15 +55,19 @@ def comparable(rows: list[dict]) -> list[dict]:
 @pytest.mark.sim
 @pytest.mark.slow
 def test_ray_rows_equal_local_rows_and_a_local_run_resumes_on_ray(tmp_path, ray_cluster):
-    local = make_job(tmp_path, "local", "spatialvla", "scale", range(3), "tiny")
-    assert execute_jobs([local], executor="local", progress=False) == 3
-    mixed = make_job(tmp_path, "mixed", "spatialvla", "scale", range(1), "tiny")
+    """A folder begun locally (episode 2) and resumed on Ray (episodes 0 and 1, one per worker); Ray's rows equal
+    the one-at-a-time rows tests/evaluation/test_worker.py plays on the local path (one recording per session)."""
+    from tests.evaluation.test_worker import close_held_worker, play_both_ways
+
+    local = [result.row for result in play_both_ways("spatialvla", "scale", batch_size=2)[0]]  # episodes 0 and 1
+    close_held_worker()  # its env processes are not kept beside the Ray workers
+    mixed = make_job(tmp_path, "mixed", "spatialvla", "scale", range(2, 3), "tiny")
     assert execute_jobs([mixed], executor="local", progress=False) == 1
     mixed.specs = [EpisodeSpec("carrot", i, 0) for i in range(3)]  # the same folder, now resumed on Ray
     assert execute_jobs([mixed], executor="ray", workers=2, progress=False) == 2
     rows = mixed.store.rows()
     assert len(rows) == 3 and len({(r["task"], r["episode_id"], r["seed"]) for r in rows}) == 3
-    assert comparable(rows) == comparable(local.store.rows())
+    assert comparable([row for row in rows if row["episode_id"] < 2]) == comparable(local)
     assert all(row["u_mean"] is not None and row["gamma_mean"] != 1.0 for row in rows)  # SCALE sampled on Ray
 
 
@@ -127,7 +131,7 @@ def test_ctrl_c_stops_the_ray_workers_keeps_finished_episodes_and_the_run_resume
     from simpler_scale import sweep
 
     path = tmp_path / "sweep.yaml"
-    path.write_text("name: interrupted\ntasks: [carrot]\nepisodes: '0:4'\n"
+    path.write_text("name: interrupted\ntasks: [carrot]\nepisodes: '0:3'\n"
                     "runs: [{policy: spatialvla, checkpoint: tiny, methods: [greedy]}]\n")
     out = tmp_path / "out"
     rows = out / "spatialvla_tiny_greedy" / "episodes.jsonl"
@@ -143,10 +147,10 @@ def test_ctrl_c_stops_the_ray_workers_keeps_finished_episodes_and_the_run_resume
     assert process.returncode == 130, stderr
     assert "finished episodes are saved" in stderr and "Traceback" not in stderr
     kept = rows.read_bytes().count(b"\n")
-    assert 1 <= kept < 4
+    assert 1 <= kept < 3  # the third episode starts only after a first one finished
     assert sweep.main([str(path), "--out", str(out), "--no-progress"]) == 0  # the rest, on the local executor
     keys = sorted(json.loads(line)["episode_id"] for line in rows.read_text().splitlines())
-    assert keys == [0, 1, 2, 3]
+    assert keys == [0, 1, 2]
 
 
 @pytest.mark.sim

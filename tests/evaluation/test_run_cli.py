@@ -53,16 +53,6 @@ def test_offline_hub_id_error_says_how_to_continue(tmp_path, monkeypatch):
     assert "Traceback" not in result.stderr
 
 
-@pytest.fixture(scope="module")
-def demo_run(tmp_path_factory):
-    """The README's main job: tiny SpatialVLA, SCALE, carrot episodes 0 and 1, recorded."""
-    out = tmp_path_factory.mktemp("demo") / "run"
-    code = main(["--policy", "spatialvla", "--checkpoint", "tiny", "--method", "scale", "--tasks", "carrot",
-                 "--episodes", "0:2", "--record", "--out", str(out), "--no-progress"])
-    assert code == 0
-    return out
-
-
 def test_end_to_end_results(demo_run):
     frame = pd.read_parquet(demo_run / "episodes.parquet")
     assert list(frame[["task", "episode_id", "seed"]].itertuples(index=False, name=None)) == [

@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import atexit
 import functools
 
 import numpy as np
 import pytest
 
-from simpler_scale.evaluation.config import resolve
+from simpler_scale.evaluation.config import config_hash, resolve
+from simpler_scale.evaluation.executors.queue import replica_key
 from simpler_scale.evaluation.plan import EpisodeSpec, batches
 from simpler_scale.evaluation.worker import EpisodeWorker, RunIdentity, policy_settings
 from simpler_scale.results.episodes import ROW_COLUMNS
@@ -65,20 +67,53 @@ def assert_rows_equal(sequential, batched):
         assert [s.trace is None for s in alone.steps] == [s.trace is None for s in together.steps]
 
 
+_held: dict[str, EpisodeWorker] = {}
+
+
+def held_worker(config: dict, batch_size: int) -> EpisodeWorker:
+    """The worker of ``config``'s replica, envs and ``batch_size``, kept for the next call that needs the same: the
+    methods of one backbone share it (loading a policy and starting B env processes cost about an episode), and
+    only one worker's env processes are alive at a time."""
+    key = repr((replica_key(config), config["env"], batch_size))
+    if key not in _held:
+        close_held_worker()
+        _held[key] = EpisodeWorker(policy_settings(config), config["env"], batch_size=batch_size)
+    return _held[key]
+
+
+def close_held_worker() -> None:
+    for worker in _held.values():
+        worker.close()
+    _held.clear()
+
+
+atexit.register(close_held_worker)  # when other modules played (tests/results/test_steps.py run alone)
+
+
+@pytest.fixture(scope="module", autouse=True)
+def free_the_held_worker_after_this_module():
+    yield
+    close_held_worker()
+
+
 @functools.cache
 def play_both_ways(policy: str, method: str, batch_size: int, task: str = "carrot"):
-    """The same specs played one at a time and as one batch, by one worker (so both share its envs). Played once
-    per session: tests/results/test_steps.py compares the steps of the very runs the rows are compared on here."""
+    """The same specs played one at a time and as one batch, by one worker (so both share its envs), with the row
+    identity a run of that config writes. Played once per session: tests/results/test_steps.py compares the steps
+    of the very runs the rows are compared on here, and tests/evaluation/test_ray_executor.py the Ray executor's
+    rows with the one-at-a-time ones."""
     config = {**resolve(policy), "checkpoint": "tiny" if policy != "scripted" else None, "method": method}
-    identity = RunIdentity(policy, str(config["checkpoint"]), method, "test", "test")
     specs = [EpisodeSpec(task, episode_id, 0) for episode_id in range(batch_size)]
-    worker = EpisodeWorker(policy_settings(config), config["env"], batch_size=batch_size)
+    worker = held_worker(config, batch_size)
+    identity = RunIdentity(policy, worker.policy.checkpoint, method, config_hash(config, method, config["checkpoint"]),
+                           "test")
+    play = dict(config=config, identity=identity, run_dir=None, record=False)
     try:
-        play = dict(config=config, identity=identity, run_dir=None, record=False)
         sequential = [worker.play([spec], **play)[0] for spec in specs]
         batched = worker.play(specs, **play)
-    finally:
-        worker.close()
+    except BaseException:
+        close_held_worker()  # a worker that failed mid-batch is not reused
+        raise
     return sequential, batched
 
 
@@ -86,10 +121,10 @@ def play_both_ways(policy: str, method: str, batch_size: int, task: str = "carro
 @pytest.mark.slow
 @pytest.mark.parametrize(("policy", "method", "batch_size"), [
     ("spatialvla", "greedy", 2), ("spatialvla", "scale", 2), ("spatialvla", "sampling", 2),
-    ("pi0fast", "greedy", 2), ("pi0fast", "scale", 4), ("pi0fast", "sampling", 2)])
+    ("pi0fast", "greedy", 2), ("pi0fast", "sampling", 2), ("pi0fast", "scale", 4)])
 def test_a_batch_gives_the_rows_of_one_at_a_time(policy, method, batch_size):
     """Every (backbone, method) batched; one of them at B = 4 (each played episode costs seconds: B = 4 everywhere
-    was most of the suite's time)."""
+    was most of the suite's time). Ordered so that consecutive cases share a worker (``held_worker``)."""
     assert_rows_equal(*play_both_ways(policy, method, batch_size=batch_size))
 
 
