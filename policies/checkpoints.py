@@ -165,13 +165,18 @@ def resolve_checkpoint(checkpoint: str | Path, validate: Callable[[Path], Any] |
             validate(path)
         return path
     name = str(checkpoint)
-    if name.count("/") != 1 or name.startswith((".", "/", "~")):
+    if not is_hub_id(name):
         raise CheckpointNotFoundError(f"checkpoint folder {name!r} does not exist")
     folder = _download(name, metadata)
     if validate is not None:
         validate(folder)
     weights = weights(folder) if callable(weights) else weights
     return _download(name, weights) if weights else folder
+
+
+def is_hub_id(name: str) -> bool:
+    """Whether ``resolve_checkpoint`` fetches ``name`` from the Hub: ``owner/repo`` and no such local path."""
+    return name.count("/") == 1 and not name.startswith((".", "/", "~")) and not Path(name).expanduser().exists()
 
 
 def _download(name: str, patterns: Sequence[str]) -> Path:

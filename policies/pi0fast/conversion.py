@@ -3,9 +3,10 @@
 The folder is what ``PI0FastPolicy.save_pretrained`` writes in LeRobot 0.6 — ``config.json``, ``model.safetensors``
 (PaliGemma under ``model.paligemma_with_expert.paligemma.``, the tied head as ``lm_head.weight``, which LeRobot copies
 onto the embedding), the processor pipelines with QUANTILES normalisers holding openpi's statistics, the text and
-FAST tokenizers — plus ``openpi_conversion.json``: the architecture and the openpi policy I/O, with which this
-project's loader reproduces the direct load bit for bit (LeRobot ignores the file; see the README for what LeRobot
-then does differently).
+FAST tokenizers — with two fields more (the action-tokenizer step's PaliGemma tokenizer and ``fast_skip_tokens``,
+which LeRobot's save leaves to defaults that fetch ``google/paligemma-3b-pt-224``), plus ``openpi_conversion.json``:
+the architecture and the openpi policy I/O, with which this project's loader reproduces the direct load bit for bit
+(LeRobot ignores the file; see the README for what LeRobot then does differently).
 """
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ from pathlib import Path
 
 from safetensors.torch import save_file
 
-from policies.checkpoints import CheckpointError
+from policies.checkpoints import CheckpointError, is_hub_id
 from policies.pi0fast.configuration import LEROBOT_WEIGHT_PREFIXES, TextArchitecture, VisionArchitecture
 from policies.pi0fast.loading import load
 from policies.pi0fast.modeling import EMBED_KEY
@@ -64,6 +65,7 @@ def _write_folder(policy: Pi0FastPolicy, folder: Path, preset_name: str, source:
     save_file({f"{ACTION_KEY}.{name}": value.contiguous() for name, value in stats[ACTION_KEY].items()},
               str(folder / POSTPROCESSOR_STATS))
     features = _features(config)
+    text_name, fast_name = _lerobot_tokenizer_names(config)
     norm_map = {"VISUAL": "IDENTITY", **config.normalization}
     normaliser = {"eps": OPENPI_EPS, "features": features, "norm_map": norm_map}
     _write_json(folder / "policy_preprocessor.json", {"name": "policy_preprocessor", "steps": [
@@ -75,9 +77,10 @@ def _write_folder(policy: Pi0FastPolicy, folder: Path, preset_name: str, source:
         {"registry_name": "pi0_fast_prepare_state_tokenizer_processor_step", "config": {}},
         {"registry_name": "tokenizer_processor", "config": {
             "max_length": config.tokenizer_max_length, "task_key": "task", "padding_side": "right",
-            "padding": "max_length", "truncation": True, "tokenizer_name": "text_tokenizer"}},
+            "padding": "max_length", "truncation": True, "tokenizer_name": text_name}},
         {"registry_name": "action_tokenizer_processor", "config": {
-            "trust_remote_code": True, "max_action_tokens": 256, "action_tokenizer_name": "fast_tokenizer"}},
+            "trust_remote_code": True, "max_action_tokens": 256, "action_tokenizer_name": fast_name,
+            "fast_skip_tokens": config.fast_skip_tokens, "paligemma_tokenizer_name": text_name}},
         {"registry_name": "device_processor", "config": {"device": "cpu", "float_dtype": None}},
     ]})
     _write_json(folder / "policy_postprocessor.json", {"name": "policy_postprocessor", "steps": [
@@ -95,6 +98,14 @@ def _write_folder(policy: Pi0FastPolicy, folder: Path, preset_name: str, source:
     policy.fast.save_pretrained(folder / "fast_tokenizer")
 
 
+def _lerobot_tokenizer_names(config) -> tuple[str, str]:
+    """The text and FAST tokenizers as LeRobot's config and pipelines name them: the Hub ids the conversion fetched
+    them from (LeRobot loads the FAST processor only as that repository's remote code), else the folder's own
+    copies, which transformers resolves from the working directory (our loader reads them from the folder)."""
+    return tuple(name if is_hub_id(name) else own
+                 for name, own in ((config.text_tokenizer, "text_tokenizer"), (config.action_tokenizer, "fast_tokenizer")))
+
+
 def _features(config) -> dict:
     return {CAMERA: {"type": "VISUAL", "shape": [3, config.image_size, config.image_size]},
             STATE_KEY: {"type": "STATE", "shape": [config.state_dim]},
@@ -105,6 +116,7 @@ def _lerobot_config(policy: Pi0FastPolicy) -> dict:
     """LeRobot 0.6's ``PI0FastConfig`` fields (as its ``save_pretrained`` writes them) for this policy."""
     config = policy.config
     features = _features(config)
+    text_name, fast_name = _lerobot_tokenizer_names(config)
     return {
         "type": "pi0_fast", "n_obs_steps": 1,
         "input_features": {CAMERA: features[CAMERA], STATE_KEY: features[STATE_KEY]},
@@ -116,8 +128,8 @@ def _lerobot_config(policy: Pi0FastPolicy) -> dict:
         "max_action_dim": 32, "max_action_tokens": 256, "use_relative_actions": False,
         "relative_exclude_joints": ["gripper"], "action_feature_names": None, "rtc_config": None,
         "image_resolution": [config.image_size, config.image_size], "empty_cameras": config.padding_cameras,
-        "tokenizer_max_length": config.tokenizer_max_length, "text_tokenizer_name": "text_tokenizer",
-        "action_tokenizer_name": "fast_tokenizer", "temperature": 0.0,
+        "tokenizer_max_length": config.tokenizer_max_length, "text_tokenizer_name": text_name,
+        "action_tokenizer_name": fast_name, "temperature": 0.0,
         "max_decoding_steps": config.max_decoding_steps, "fast_skip_tokens": config.fast_skip_tokens,
         "validate_action_token_prefix": config.validate_action_prefix, "use_kv_cache": True,
         "normalization_mapping": {"VISUAL": "IDENTITY", **config.normalization},

@@ -18,7 +18,7 @@ from policies.pi0fast.configuration import TEXT_VARIANTS, VISION_VARIANTS, Pi0Fa
 from policies.pi0fast.fast_tokenizer import FASTTokenizer
 from policies.pi0fast.modeling import Pi0FastModel
 from policies.pi0fast.policy import Pi0FastPolicy
-from policies.pi0fast.processing import Normalizer
+from policies.pi0fast.processing import Normalizer, TextTokenizer
 from policies.pi0fast.tiny import text_pieces, tiny_text_tokenizer
 from policies.random_weights import META, architecture, materialise, parameters_on_meta
 
@@ -58,11 +58,16 @@ def build_full_model(config: Pi0FastConfig, device: torch.device | str, dtype: t
     return model
 
 
+def stand_in_text_tokenizer(vocab_size: int) -> TextTokenizer:
+    """The tiny word-by-word tokenizer padded with never-chosen ``<unusedN>`` pieces to ``vocab_size`` ids."""
+    pieces = text_pieces()
+    pieces += [(f"<unused{index}>", -20.0) for index in range(vocab_size - len(pieces))]
+    return tiny_text_tokenizer(pieces)
+
+
 def build_full_policy(device: torch.device | str = "cpu", dtype: torch.dtype = torch.bfloat16, seed: int = 0,
                       execute_steps: int = 4, **settings) -> Pi0FastPolicy:
     config = full_config(**settings)
-    pieces = text_pieces()
-    pieces += [(f"<unused{index}>", -20.0) for index in range(config.vocab_size - len(pieces))]
-    return Pi0FastPolicy(build_full_model(config, device, dtype, seed), config, tiny_text_tokenizer(pieces),
-                         stand_in_fast_tokenizer(seed), Normalizer.identity(), checkpoint=CHECKPOINT,
-                         execute_steps=execute_steps)
+    return Pi0FastPolicy(build_full_model(config, device, dtype, seed), config,
+                         stand_in_text_tokenizer(config.vocab_size), stand_in_fast_tokenizer(seed),
+                         Normalizer.identity(), checkpoint=CHECKPOINT, execute_steps=execute_steps)

@@ -141,3 +141,23 @@ def test_the_mapping_at_full_size_on_meta_has_paligemma_3b_parameters():
     model = build_full_model(full_config(), "meta", torch.bfloat16)
     check_fit(model, {k: tuple(v.shape) for k, v in state.items()}, "the full-size tree")
     assert parameter_count(model) == 2_923_335_408
+
+
+def test_lerobot_names_a_hub_tokenizer_by_its_id_and_a_bundled_one_by_its_copy(tmp_path, monkeypatch):
+    """LeRobot loads the tokenizers named in config.json and the pipelines (the FAST one only as Hub remote code),
+    so a tokenizer fetched from the Hub keeps its id; a bundled one is named by the folder's copy."""
+    pytest.importorskip("tensorstore")
+    monkeypatch.setattr("huggingface_hub.snapshot_download",
+                        FakeHub(tmp_path / "hub", {"org/paligemma-tokenizer": FIXTURE / "text_tokenizer"}))
+    out = tmp_path / "converted"
+    assert convert.main(["openpi", str(FIXTURE), str(out), "--tokenizer", "org/paligemma-tokenizer"]) == 0
+    config = json.loads((out / "config.json").read_text())
+    steps = {step["registry_name"]: step["config"]
+             for step in json.loads((out / "policy_preprocessor.json").read_text())["steps"]}
+    assert (config["text_tokenizer_name"], config["action_tokenizer_name"]) == ("org/paligemma-tokenizer",
+                                                                                "fast_tokenizer")
+    assert steps["tokenizer_processor"]["tokenizer_name"] == "org/paligemma-tokenizer"
+    assert steps["action_tokenizer_processor"] == {
+        "trust_remote_code": True, "max_action_tokens": 256, "action_tokenizer_name": "fast_tokenizer",
+        "fast_skip_tokens": 128, "paligemma_tokenizer_name": "org/paligemma-tokenizer"}
+    assert load(str(out)).text.encode("put the spoon") == load(str(FIXTURE)).text.encode("put the spoon")
