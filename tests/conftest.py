@@ -55,12 +55,12 @@ def bridge_envs():
 
 @pytest.fixture(scope="session")
 def demo_run(tmp_path_factory) -> Path:
-    """The README's main job: tiny SpatialVLA, SCALE, carrot episodes 0 and 1, recorded. Run once per session: the
+    """The README's main job: the reference SpatialVLA, SCALE, carrot episodes 0 and 1, recorded. Run once per session: the
     run command's tests and the analysis's read the same folder (none changes its episodes)."""
     from simpler_scale.run import main
 
     out = tmp_path_factory.mktemp("demo") / "run"
-    code = main(["--policy", "spatialvla", "--checkpoint", "tiny", "--method", "scale", "--tasks", "carrot",
+    code = main(["--policy", "spatialvla", "--checkpoint", "reference", "--method", "scale", "--tasks", "carrot",
                  "--episodes", "0:2", "--record", "--out", str(out), "--no-progress"])
     assert code == 0
     return out

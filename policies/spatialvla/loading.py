@@ -18,7 +18,6 @@ from policies.spatialvla.policy import DEFAULT_CHECKPOINT, SpatialVLAPolicy
 from policies.spatialvla.processing import DEFAULT_UNNORM_KEY, SpatialVLAProcessor
 from policies.spatialvla.tiny import build_tiny_policy
 
-
 REFERENCE_FOLDER = Path(__file__).resolve().parent / "reference"
 REFERENCE_CHECKPOINTS = ("reference", "reference-zero-shot", "reference-fine-tuned")
 """The reference VLA's shipped checkpoints (trained here by behaviour cloning: policies/spatialvla/reference/)."""

@@ -166,8 +166,8 @@ def test_usage_errors_exit_2_with_one_message(tmp_path, capsys):
 
 @pytest.mark.sim
 @pytest.mark.slow
-def test_a_real_tiny_run_writes_its_steps_and_analyzes(demo_run, tmp_path):
-    """The README's job end to end (the session's ``demo_run``: tiny SpatialVLA, SCALE, carrot episodes 0 and 1),
+def test_the_readme_run_writes_its_steps_and_analyzes(demo_run, tmp_path):
+    """The README's job end to end (the session's ``demo_run``: reference SpatialVLA, SCALE, carrot episodes 0, 1),
     then the analysis."""
     run, out = demo_run, tmp_path / "analysis"
     steps, episodes = pd.read_parquet(run / "steps.parquet"), pd.read_parquet(run / "episodes.parquet")

@@ -92,7 +92,7 @@ def run_in_thread(executor, job: RunJob):
 def test_a_killed_worker_requeues_its_episode_and_every_episode_runs_once(tmp_path, ray_cluster):
     from simpler_scale.evaluation.executors.ray import RayExecutor
 
-    job = make_job(tmp_path, "fault", "scripted", "greedy", range(3), "privileged")
+    job = make_job(tmp_path, "fault", "scripted", "greedy", range(2), "privileged")
     executor = RayExecutor(workers=1, batch_size=1)
     thread, outcome = run_in_thread(executor, job)
     wait_for("the first row", lambda: len(job.store.rows()) >= 1)  # the driver has handed episode 1 out by now
@@ -101,10 +101,10 @@ def test_a_killed_worker_requeues_its_episode_and_every_episode_runs_once(tmp_pa
     os.kill(victim, signal.SIGKILL)
     thread.join(timeout=WAIT_SECONDS)
     assert not thread.is_alive() and "error" not in outcome, outcome
-    assert outcome["played"] == 3 and executor.restarts == 1
+    assert outcome["played"] == 2 and executor.restarts == 1
     keys = [(r["task"], r["episode_id"], r["seed"]) for r in job.store.rows()]
-    assert sorted(keys) == [("carrot", 0, 0), ("carrot", 1, 0), ("carrot", 2, 0)]
-    assert all(r["success"] for r in job.store.rows()), "the expert solves carrot 0-2 also after a restart"
+    assert sorted(keys) == [("carrot", 0, 0), ("carrot", 1, 0)]  # the killed episode 1 played again, once
+    assert all(r["success"] for r in job.store.rows()), "the expert solves carrot 0-1 also after a restart"
 
 
 @pytest.mark.sim

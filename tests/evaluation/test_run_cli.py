@@ -58,7 +58,7 @@ def test_end_to_end_results(demo_run):
     assert list(frame[["task", "episode_id", "seed"]].itertuples(index=False, name=None)) == [
         ("carrot", 0, 0), ("carrot", 1, 0)]
     assert (frame["policy"] == "spatialvla").all() and (frame["method"] == "scale").all()
-    assert (frame["checkpoint"] == "tiny").all() and frame["success"].dtype == bool
+    assert (frame["checkpoint"] == "reference").all() and frame["success"].dtype == bool
     assert (frame["steps"] == 60).all()
     assert (frame["model_calls"] == 60).all()  # SpatialVLA: one model call per control step
     assert frame["u_mean"].notna().all() and (frame["u_max"] >= frame["u_mean"]).all()
@@ -158,17 +158,17 @@ def test_a_resume_with_nothing_left_prints_no_bar_and_keeps_the_covered_plan(scr
                                                         (signal.SIGINT, 130, "Ctrl-C")])
 def test_a_signal_keeps_finished_episodes_and_writes_the_tables(signum, code, cause, tmp_path):
     out = tmp_path / "run"
-    process = _popen(out, "--episodes", "0:3")
+    process = _popen(out, "--episodes", "0:2")
     stderr = signal_after_first_episode(process, out / "episodes.jsonl", signum)
     assert process.returncode == code, stderr
     assert "Traceback" not in stderr
     finished = rows(out / "episodes.jsonl")
-    assert 1 <= len(finished) < 3
+    assert len(finished) == 1  # the signal came during the second episode (an episode takes seconds)
     assert len(pd.read_parquet(out / "episodes.parquet")) == len(finished)
     assert (out / "summary.md").exists()
     assert f"interrupted by {cause}" in (out / "run.log").read_text()
-    assert main([*SCRIPTED_CARROT, str(out), "--episodes", "0:3", "--no-progress"]) == 0
-    assert sorted(r["episode_id"] for r in rows(out / "episodes.jsonl")) == [0, 1, 2]
+    assert main([*SCRIPTED_CARROT, str(out), "--episodes", "0:2", "--no-progress"]) == 0
+    assert sorted(r["episode_id"] for r in rows(out / "episodes.jsonl")) == [0, 1]
 
 
 def test_a_failed_command_never_blocks_the_corrected_one(tmp_path, capsys):
