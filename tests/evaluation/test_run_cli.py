@@ -93,13 +93,13 @@ def test_end_to_end_recordings(demo_run):
 
 def test_rerun_resumes_without_duplicates(demo_run, capsys):
     before = (demo_run / "episodes.jsonl").read_text()
-    assert main(["--policy", "spatialvla", "--checkpoint", "tiny", "--method", "scale", "--tasks", "carrot",
+    assert main(["--policy", "spatialvla", "--checkpoint", "reference", "--method", "scale", "--tasks", "carrot",
                  "--episodes", "0:2", "--record", "--out", str(demo_run), "--no-progress"]) == 0
     assert (demo_run / "episodes.jsonl").read_text() == before
 
 
 def test_other_configuration_in_the_same_folder_is_refused(demo_run, capsys):
-    code = main(["--policy", "spatialvla", "--checkpoint", "tiny", "--method", "greedy", "--tasks", "carrot",
+    code = main(["--policy", "spatialvla", "--checkpoint", "reference", "--method", "greedy", "--tasks", "carrot",
                  "--episodes", "0:2", "--out", str(demo_run), "--no-progress"])
     assert code == 2
     assert "method: 'scale' → 'greedy'" in capsys.readouterr().err
