@@ -17,6 +17,7 @@ from pathlib import Path
 from policies.checkpoints import CheckpointError
 from policies.pi0fast.conversion import convert_openpi
 from policies.pi0fast.presets import DEFAULT_PRESET, PRESETS
+from simpler_scale.evaluation.exits import EXIT_DONE, EXIT_USAGE, error_line
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -31,10 +32,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         out = convert_openpi(args.source, args.out, args.preset, args.tokenizer)
     except (CheckpointError, OSError) as error:
-        print(f"error: {' '.join(str(error).split())}", file=sys.stderr)
-        return 2
+        print(error_line(error), file=sys.stderr)
+        return EXIT_USAGE
     print(f"wrote {out}", file=sys.stderr)
-    return 0
+    return EXIT_DONE
 
 
 if __name__ == "__main__":

@@ -40,8 +40,12 @@ def main(argv: list[str] | None = None) -> int:
     if args.noise < 0 or not 0 <= args.noise_share <= 1:
         parser.error(f"--noise must be >= 0 and --noise-share in [0, 1], got {args.noise}, {args.noise_share}")
     try:
-        settings = DemoSettings(tuple(parse_tasks(args.tasks)), args.episodes, args.noise, args.noise_share, args.image_size,
-                                args.seed)
+        tasks = tuple(parse_tasks(args.tasks))
+    except ValueError as error:  # an unknown or repeated task name
+        print(error_line(error), file=sys.stderr)
+        return EXIT_USAGE
+    try:
+        settings = DemoSettings(tasks, args.episodes, args.noise, args.noise_share, args.image_size, args.seed)
         out = prepare_folder(args.out)
         check_resumable(out, settings)
         todo = pending(out, settings)
@@ -56,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
                 bar.update()
                 if args.no_progress:
                     print(f"{task} shard {shard}: {shard_kept} demos kept, {shard_frames} frames", file=sys.stderr)
-    except (ValueError, DatasetError, FolderError) as error:
+    except (DatasetError, FolderError) as error:
         print(error_line(error), file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:

@@ -47,6 +47,10 @@ def main(argv: list[str] | None = None) -> int:
         torch.set_num_threads(args.threads)
     try:
         tasks = None if args.tasks == "all" else tuple(parse_tasks(args.tasks))
+    except ValueError as error:  # an unknown or repeated task name
+        print(error_line(error), file=sys.stderr)
+        return EXIT_USAGE
+    try:
         settings = TrainSettings(str(args.data.resolve()), tasks, args.steps, args.batch_size, args.lr,
                                  seed=args.seed, init=str(args.init.resolve()) if args.init else None)
         out = prepare_folder(args.out)
@@ -62,7 +66,7 @@ def main(argv: list[str] | None = None) -> int:
             if resumed:
                 print(f"resuming the training in {out}", file=sys.stderr)
             train(out, settings, progress)
-    except (DatasetError, TrainingError, FolderError, CheckpointError, ValueError) as error:
+    except (DatasetError, TrainingError, FolderError, CheckpointError) as error:
         print(error_line(error), file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:
