@@ -98,15 +98,15 @@ def tiny_config_dict(vocab_size: int, image_token_index: int, vision: dict | Non
     return config
 
 
-def processor_configs(bin_policy: dict, statistics: dict, image_size: int = 224, patch_size: int = 14,
-                      unnorm_key: str = DEFAULT_UNNORM_KEY) -> tuple[dict, dict]:
-    """processor_config.json and preprocessor_config.json contents for these bins and action statistics."""
+def processor_configs(bin_policy: dict, statistics: dict, image_size: int = 224,
+                      patch_size: int = 14) -> tuple[dict, dict]:
+    """processor_config.json and preprocessor_config.json contents for these bins and Bridge action statistics."""
     processor_config = {
         "action_chunk_size": 4,
         "action_config": {"num_bins": NUM_BINS, "use_spherical": True},
         "bin_policy": bin_policy,
-        "statistics": {unnorm_key: {"action": statistics}},
-        "intrinsic_config": {unnorm_key: BRIDGE_CAMERA, DEFAULT_INTRINSICS_KEY: BRIDGE_CAMERA},
+        "statistics": {DEFAULT_UNNORM_KEY: {"action": statistics}},
+        "intrinsic_config": {DEFAULT_UNNORM_KEY: BRIDGE_CAMERA, DEFAULT_INTRINSICS_KEY: BRIDGE_CAMERA},
     }
     image_config = {"size": {"height": image_size, "width": image_size},
                     "image_seq_length": (image_size // patch_size) ** 2, "rescale_factor": 1 / 255}
@@ -122,7 +122,7 @@ def gaussian_bin_policy(gaussians: dict[str, tuple[float, float]]) -> dict:
 
 def tiny_processor(tokenizer: Tokenizer, unnorm_key: str = DEFAULT_UNNORM_KEY) -> SpatialVLAProcessor:
     processor_config, image_config = processor_configs(gaussian_bin_policy(ILLUSTRATIVE_GAUSSIANS),
-                                                       BRIDGE_ACTION_STATISTICS, unnorm_key=unnorm_key)
+                                                       BRIDGE_ACTION_STATISTICS)
     return SpatialVLAProcessor.from_parts(tokenizer, processor_config, image_config, bos_token_id=2,
                                           unnorm_key=unnorm_key)
 

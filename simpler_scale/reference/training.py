@@ -266,7 +266,7 @@ def train(out: Path, settings: TrainSettings, on_step: Callable[[dict], None] = 
             optimizer.step()
             step += 1
             if step % log_every == 0 or step == settings.steps:
-                record = {"step": step, "loss": round(float(loss), 5), "token_accuracy": round(accuracy, 4),
+                record = {"step": step, "loss": round(loss.item(), 5), "token_accuracy": round(accuracy, 4),
                           "lr": optimizer.param_groups[0]["lr"], "seconds": round(time.perf_counter() - started, 1)}
                 log.write(json.dumps(record) + "\n")
                 log.flush()
