@@ -1,5 +1,5 @@
 """Train the reference VLA: ``python -m simpler_scale.train --data DIR --out CKPT [--steps 3000] [--tasks all]
-[--init CKPT] [--batch-size 16] [--lr 1e-3] [--seed 0]``.
+[--init CKPT] [--size small] [--batch-size 16] [--lr 1e-3] [--no-op-weight 1] [--seed 0]``.
 
 Behaviour cloning of the SpatialVLA architecture on a ``simpler_scale.demos`` folder, on the CPU
 (``simpler_scale.reference.training``). CKPT becomes a checkpoint folder in the official layout (``--policy
@@ -21,7 +21,7 @@ from envs.tasks import parse_tasks
 from policies.checkpoints import CheckpointError
 from simpler_scale.evaluation.exits import EXIT_DONE, EXIT_INTERRUPTED, EXIT_USAGE, error_line
 from simpler_scale.reference.dataset import DatasetError
-from simpler_scale.reference.training import STATE, TrainingError, TrainSettings, train
+from simpler_scale.reference.training import MODEL_SIZES, STATE, TrainingError, TrainSettings, train
 from simpler_scale.results.folder import FolderError, prepare_folder
 
 
@@ -32,8 +32,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=3000, help="optimizer steps in all (default 3000)")
     parser.add_argument("--tasks", default="all", help="the dataset's tasks to train on (default all)")
     parser.add_argument("--init", type=Path, default=None, help="a checkpoint to fine-tune (keeps its tokenisation)")
+    parser.add_argument("--size", choices=sorted(MODEL_SIZES), default="small",
+                        help="the model size of a new model (default small; ignored with --init)")
     parser.add_argument("--batch-size", type=int, default=16)
     parser.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (AdamW, warm-up then cosine)")
+    parser.add_argument("--no-op-weight", type=float, default=1.0,
+                        help="loss weight of the expert's no-op frames (waits, holds; default 1: plain cross-entropy)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the initial weights and the batches")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     parser.add_argument("--no-progress", action="store_true", help="log lines only, no progress bar")
@@ -43,6 +47,8 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"--{name.replace('_', '-')} must be >= {minimum}, got {getattr(args, name)}")
     if not args.lr > 0:
         parser.error(f"--lr must be > 0, got {args.lr}")
+    if not 0 < args.no_op_weight <= 1:
+        parser.error(f"--no-op-weight must be in (0, 1], got {args.no_op_weight}")
     if args.threads:
         torch.set_num_threads(args.threads)
     try:
@@ -52,7 +58,8 @@ def main(argv: list[str] | None = None) -> int:
         return EXIT_USAGE
     try:
         settings = TrainSettings(str(args.data.resolve()), tasks, args.steps, args.batch_size, args.lr,
-                                 seed=args.seed, init=str(args.init.resolve()) if args.init else None)
+                                 seed=args.seed, init=str(args.init.resolve()) if args.init else None,
+                                 no_op_weight=args.no_op_weight, size=MODEL_SIZES[args.size])
         out = prepare_folder(args.out)
         resumed = (out / STATE / "state.json").exists()
         with tqdm(total=args.steps, unit="step", disable=args.no_progress, file=sys.stderr) as bar:

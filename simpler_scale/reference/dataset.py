@@ -60,6 +60,14 @@ class Frames:
         return Frames(self.tasks[keep], self.demos[keep], self.frames[keep], self.instructions[keep],
                       self.images[keep], self.actions[keep])
 
+    def no_ops(self) -> np.ndarray:
+        """(N,) bool: frames whose label commands nothing new (under 1 mm and 1 mrad of motion, the gripper as the
+        frame before asked): the expert's waits for the arm to settle or the gripper to close, and its holds."""
+        first = np.concatenate([[True], (self.tasks[1:] != self.tasks[:-1]) | (self.demos[1:] != self.demos[:-1])])
+        previous_gripper = np.where(first, np.nan, np.roll(self.actions[:, 6], 1))
+        still = (np.abs(self.actions[:, :6]).max(axis=1) < 1e-3)
+        return still & (self.actions[:, 6] == previous_gripper)
+
     def chunk_labels(self, horizon: int) -> np.ndarray:
         """(N, horizon, 7): each frame's action and the next ``horizon`` − 1 of its demo, the last one repeated."""
         starts = np.flatnonzero((self.tasks[1:] != self.tasks[:-1]) | (self.demos[1:] != self.demos[:-1])) + 1

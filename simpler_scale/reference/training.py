@@ -60,8 +60,8 @@ CHECKPOINT_FILES = ("config.json", "model.safetensors", "tokenizer.json", "proce
 
 @dataclass(frozen=True)
 class ModelSize:
-    """The issue's cheapest measured row: 112 px / 14 → 64 image tokens, SigLIP 64 × 4, Gemma2 128 × 2 (~13.5 ms
-    per training sample on 2 cores)."""
+    """A model size for 2 cores; the default is the cheapest: 112 px / 14 → 64 image tokens, SigLIP 64 × 4,
+    Gemma2 128 × 2 (13.5–25 ms per training sample on 2 cores, depending on the machine)."""
 
     image_size: int = 112
     patch_size: int = 14
@@ -82,6 +82,13 @@ class ModelSize:
                 "num_key_value_heads": max(1, heads // 2), "head_dim": 32, "query_pre_attn_scalar": 32}
 
 
+MODEL_SIZES = {
+    "small": ModelSize(),
+    "base": ModelSize(vision_width=128, vision_layers=6),  # a wider, deeper SigLIP: ~1.6× the cost of "small"
+}
+"""The sizes ``--size`` names."""
+
+
 @dataclass(frozen=True)
 class TrainSettings:
     """What decides the result (recorded in train_state/state.json; a resume must match)."""
@@ -95,6 +102,7 @@ class TrainSettings:
     weight_decay: float = 0.01
     seed: int = 0
     init: str | None = None  # a checkpoint to fine-tune (keeps its tokenisation)
+    no_op_weight: float = 1.0  # loss weight of the expert's no-op frames (Frames.no_ops); 1: plain cross-entropy
     size: ModelSize = field(default_factory=ModelSize)
 
 
@@ -170,10 +178,14 @@ def learning_rate(settings: TrainSettings, step: int) -> float:
 
 
 def loss_and_accuracy(model: SpatialVLAModel, processor: SpatialVLAProcessor, images: np.ndarray,
-                      prompts: list[torch.Tensor], labels: torch.Tensor) -> tuple[torch.Tensor, float]:
+                      prompts: list[torch.Tensor], labels: torch.Tensor,
+                      weights: torch.Tensor | None = None) -> tuple[torch.Tensor, float]:
+    """Cross-entropy over the action tokens, each sample's mean weighted by ``weights`` (None: all equal)."""
     features = model.image_features(processor.pixels_of_resized(images), processor.intrinsic)
     logits = model.teacher_forced_logits(prompts, features, labels)
-    loss = F.cross_entropy(logits.flatten(0, 1).float(), labels.flatten())
+    per_token = F.cross_entropy(logits.flatten(0, 1).float(), labels.flatten(), reduction="none")
+    per_sample = per_token.view(labels.shape).mean(dim=1)
+    loss = per_sample.mean() if weights is None else (per_sample * weights).sum() / weights.sum()
     accuracy = float((logits.argmax(-1) == labels).float().mean())
     return loss, accuracy
 
@@ -247,6 +259,9 @@ def train(out: Path, settings: TrainSettings, on_step: Callable[[dict], None] = 
     if len(frames) < settings.batch_size:
         raise DatasetError(f"{settings.data} has {len(frames)} frames, fewer than one batch of {settings.batch_size}")
     labels = token_labels(frames, processor)
+    # a no-op label is one class, while moving spreads over many direction bins: at full weight "stay" becomes the
+    # argmax wherever the direction is uncertain
+    weights = torch.from_numpy(np.where(frames.no_ops(), settings.no_op_weight, 1.0).astype(np.float32))
     prompts = {text: processor.prompt_ids(text) for text in set(frames.instructions)}
     model.train().requires_grad_(True)
     optimizer = torch.optim.AdamW(model.parameters(), lr=settings.learning_rate, weight_decay=settings.weight_decay)
@@ -259,7 +274,8 @@ def train(out: Path, settings: TrainSettings, on_step: Callable[[dict], None] = 
             for group in optimizer.param_groups:
                 group["lr"] = learning_rate(settings, step)
             loss, accuracy = loss_and_accuracy(model, processor, frames.images[index],
-                                               [prompts[text] for text in frames.instructions[index]], labels[index])
+                                               [prompts[text] for text in frames.instructions[index]], labels[index],
+                                               weights[index])
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
