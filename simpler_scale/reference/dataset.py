@@ -60,17 +60,20 @@ class Frames:
         return Frames(self.tasks[keep], self.demos[keep], self.frames[keep], self.instructions[keep],
                       self.images[keep], self.actions[keep])
 
+    def demo_starts(self) -> np.ndarray:
+        """(N,) bool: the first frame of each demonstration."""
+        return np.concatenate([[True], (self.tasks[1:] != self.tasks[:-1]) | (self.demos[1:] != self.demos[:-1])])
+
     def no_ops(self) -> np.ndarray:
         """(N,) bool: frames whose label commands nothing new (under 1 mm and 1 mrad of motion, the gripper as the
         frame before asked): the expert's waits for the arm to settle or the gripper to close, and its holds."""
-        first = np.concatenate([[True], (self.tasks[1:] != self.tasks[:-1]) | (self.demos[1:] != self.demos[:-1])])
-        previous_gripper = np.where(first, np.nan, np.roll(self.actions[:, 6], 1))
-        still = (np.abs(self.actions[:, :6]).max(axis=1) < 1e-3)
+        previous_gripper = np.where(self.demo_starts(), np.nan, np.roll(self.actions[:, 6], 1))
+        still = np.abs(self.actions[:, :6]).max(axis=1) < 1e-3
         return still & (self.actions[:, 6] == previous_gripper)
 
     def chunk_labels(self, horizon: int) -> np.ndarray:
         """(N, horizon, 7): each frame's action and the next ``horizon`` − 1 of its demo, the last one repeated."""
-        starts = np.flatnonzero((self.tasks[1:] != self.tasks[:-1]) | (self.demos[1:] != self.demos[:-1])) + 1
+        starts = np.flatnonzero(self.demo_starts())[1:]
         ends = np.append(starts, len(self)) - 1  # each demo's last row
         last = np.repeat(ends, np.diff(np.concatenate([[0], ends + 1])))
         index = np.minimum(np.arange(len(self))[:, None] + np.arange(horizon)[None], last[:, None])
