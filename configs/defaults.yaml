@@ -8,9 +8,11 @@ device: cpu                 # cpu, cuda or cuda:N
 dtype: null                 # null = the checkpoint's own dtype; float32 / bfloat16 / float16
 record: false
 
-env:                        # cpu, gpu or cuda (gpu / cuda need a CUDA machine)
-  sim_backend: cpu
+env:
+  sim_backend: cpu          # cpu, gpu or cuda (gpu / cuda need a CUDA machine)
   render_backend: cpu
+  max_steps: null           # null = each task's SIMPLER limit (60; eggplant 120); fewer = shorter episodes, for smoke
+                            # runs only (a different benchmark: part of the config hash)
 
 # How the run executes, not what it computes: not part of the config hash, so a resume may change them.
 batch_size: 1               # episodes of one task played in lock-step (>= 1)

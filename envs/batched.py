@@ -272,8 +272,9 @@ def _check_count(count: int, size: int) -> None:
 
 
 def make_batched_env(task: Task | str, size: int, **settings) -> SerialEnvs | ProcessEnvs | ManiSkillBatchedEnv:
-    """``size`` lock-step slots of ``task``; ``settings`` are ``make_env``'s (the config's ``env`` section)."""
-    task = get_task(task) if isinstance(task, str) else task
+    """``size`` lock-step slots of ``task``; ``settings`` are ``make_env``'s (the config's ``env`` section). The
+    batch's ``task`` carries the step limit of ``settings["max_steps"]``, as each slot's env does."""
+    task = (get_task(task) if isinstance(task, str) else task).limited_to(settings.get("max_steps"))
     if size < 1:
         raise ValueError(f"batch size must be >= 1, got {size}")
     if settings.get("sim_backend", "cpu") != "cpu":

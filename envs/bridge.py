@@ -143,7 +143,7 @@ class BridgeEnv:
         if self.episode_id is None:
             raise RuntimeError("call reset(episode_id, seed) before step()")
         if self.steps_taken >= self.task.max_steps:
-            raise RuntimeError(f"episode already ran its {self.task.max_steps} steps (SIMPLER's limit for "
+            raise RuntimeError(f"episode already ran its {self.task.max_steps} steps (the step limit of "
                                f"{self.task.name!r}); call reset()")
         action = np.asarray(action, dtype=np.float64)
         if action.shape != (7,) or not np.all(np.isfinite(action)):
@@ -234,10 +234,11 @@ def backend_problem(sim_backend: str, render_backend: str) -> str | None:
 
 
 def make_env(task: Task | str, sim_backend: str = "cpu", render_backend: str = "cpu",
-             allow_download: bool = True, num_envs: int = 1) -> BridgeEnv:
+             allow_download: bool = True, num_envs: int = 1, max_steps: int | None = None) -> BridgeEnv:
     """Builds the ManiSkill3 env for ``task`` (GPU backends optional, the CPU path is the default). ``num_envs`` > 1
-    (GPU sim only) builds ManiSkill's batched env, which ``envs.batched.ManiSkillBatchedEnv`` drives."""
-    task = get_task(task) if isinstance(task, str) else task
+    (GPU sim only) builds ManiSkill's batched env, which ``envs.batched.ManiSkillBatchedEnv`` drives. ``max_steps``
+    shortens its episodes below SIMPLER's limit (``Task.limited_to``)."""
+    task = (get_task(task) if isinstance(task, str) else task).limited_to(max_steps)
     for name, backend in (("sim_backend", sim_backend), ("render_backend", render_backend)):
         if backend not in BACKENDS:
             raise ValueError(f"{name} must be one of {', '.join(BACKENDS)}, got {backend!r}")

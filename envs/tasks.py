@@ -5,7 +5,7 @@ Pure data: importing this module never imports ManiSkill, so the CLI can validat
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 
 class UnknownTaskError(ValueError):
@@ -29,6 +29,15 @@ class Task:
     scene: str  # "flat_table" or "sink"
     needs_contact: bool  # success needs the source completely on the target (a contact force), as ManiSkill's evaluate
     z_tolerance: float  # ManiSkill's z_flag_required_offset (m)
+
+    def limited_to(self, max_steps: int | None) -> Task:
+        """This task with episodes of at most ``max_steps`` steps (None: SIMPLER's limit). A shorter episode is a
+        smoke run or a test of a property that needs no full episode, never SIMPLER's evaluation."""
+        if max_steps is None or max_steps >= self.max_steps:
+            return self
+        if max_steps < 1:
+            raise ValueError(f"max_steps must be >= 1 or None, got {max_steps}")
+        return replace(self, max_steps=max_steps)
 
 
 TASKS: dict[str, Task] = {

@@ -101,6 +101,7 @@ class MethodsSettings(_Section):
 class EnvSettings(_Section):
     sim_backend: Literal[ENV_BACKENDS] = _field(f"one of {', '.join(ENV_BACKENDS)}")
     render_backend: Literal[ENV_BACKENDS] = _field(f"one of {', '.join(ENV_BACKENDS)}")
+    max_steps: Integer | None = _field("an integer >= 1 or null (each task's SIMPLER limit)", ge=1)
 
 
 class RunConfig(_Section):
@@ -373,7 +374,7 @@ def build_config(policy: str | None, config_file: str | Path | None = None, over
     if config["policy"] == "scripted" and config["method"] != "greedy":
         raise ConfigError("the scripted expert takes no decoding method: use --method greedy (the default)")
     _check_cuda(config)
-    problem = backend_problem(**config["env"])
+    problem = backend_problem(config["env"]["sim_backend"], config["env"]["render_backend"])
     if problem:
         raise ConfigError(problem)
     build_run_method(config, config["method"])
@@ -384,7 +385,8 @@ def gpu_needs(config: Mapping[str, Any]) -> list[str]:
     """The settings of ``config`` that put work on a GPU (``key = value``): a CUDA device, any non-CPU env backend
     (the GPU sim, and the GPU renderer, which draws through the NVIDIA driver's Vulkan on the CPU sim too)."""
     needs = [f"device = {config['device']!r}"] if str(config["device"]).startswith("cuda") else []
-    return needs + [f"env.{key} = {value!r}" for key, value in config["env"].items() if value != "cpu"]
+    backends = {key: config["env"][key] for key in ("sim_backend", "render_backend")}
+    return needs + [f"env.{key} = {value!r}" for key, value in backends.items() if value != "cpu"]
 
 
 def _check_cuda(config: dict[str, Any]) -> None:
@@ -406,6 +408,8 @@ def decisive_settings(config: dict[str, Any], method: str, checkpoint: str) -> d
     """The ``DECISIVE_KEYS`` of a run of ``method`` on ``checkpoint``, the method sections as the parameters
     ``method`` takes from them (``method_params``)."""
     settings = {key: config[key] for key in DECISIVE_KEYS if key not in METHOD_SECTIONS}
+    if settings["env"].get("max_steps") is None:  # full episodes hash as before the setting existed: old runs resume
+        settings["env"] = {key: value for key, value in settings["env"].items() if key != "max_steps"}
     return {**settings, "checkpoint": checkpoint, "method": method, "method_params": method_settings(config, method)}
 
 

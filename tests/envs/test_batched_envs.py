@@ -18,11 +18,14 @@ def test_worker_processes_give_the_in_process_observations(bridge_envs):
     for episode_id in (1, 2):
         env.reset(episode_id=episode_id, seed=0)
         stepped.append(env.step(action))
-    envs = make_batched_env("carrot", 2)
+    envs = make_batched_env("carrot", 2, max_steps=2)  # shorter episodes: the batch and each slot's env agree
     try:
-        assert envs.size == 2
+        assert envs.size == 2 and envs.task.max_steps == 2
         observations = envs.reset([(1, 0), (2, 0)])
         after, infos = envs.step(np.stack([action, action]))
+        envs.step(np.stack([action, action]))
+        with pytest.raises(RuntimeError, match="already ran its 2 steps"):  # the slot's own refusal, passed on
+            envs.step(np.stack([action, action]))
     finally:
         envs.close()
     for got, want in zip(observations, expected, strict=True):

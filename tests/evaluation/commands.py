@@ -15,6 +15,13 @@ from pathlib import Path
 WAIT_SECONDS = 600.0
 """The bound on every wait for a child's event or exit: minutes beyond what a loaded machine needs."""
 
+SHORT_EPISODE = 20
+"""``env.max_steps`` of a test whose property needs no full episode (rows equal across batch sizes or executors,
+exactly-once steps, what a signal keeps): the same comparisons over a third of SIMPLER's 60 steps."""
+
+EXPERT_EPISODE = 40
+"""``env.max_steps`` of a shortened test that needs the scripted expert's successes (it succeeds within ~30 steps)."""
+
 
 def start(module: str, *args: str) -> subprocess.Popen:
     """``python -m <module> ARGS`` in the background, its output captured as text."""

@@ -63,6 +63,8 @@ CASES = [
     ("workers-text", [*SCRIPTED, "--workers", "many"], None, "workers = 'many': must be an integer >= 1"),
     ("executor", [*SCRIPTED, "--executor", "spark"], None, "executor = 'spark': must be local or ray"),
     ("sim-backend", [*SCRIPTED, "--set", "env.sim_backend=tpu"], None, "env.sim_backend = 'tpu': must be one of cpu"),
+    ("max-steps-0", [*SCRIPTED, "--set", "env.max_steps=0"], None,
+     "env.max_steps = 0: must be an integer >= 1 or null"),
     ("method-unknown", [*SPATIALVLA, "--method", "beam"], None, "method = 'beam': unknown method 'beam'; choose from"),
     ("scripted-samples", [*SCRIPTED, "--method", "scale"], None, "use --method greedy"),
     ("key-unknown", [*SCRIPTED, "--set", "scale.T00=1"], None, "valid keys under scale: T0, alpha, kappa, sensitivity"),

@@ -13,11 +13,12 @@ import time
 
 import pytest
 
-from simpler_scale.evaluation.config import config_hash, resolve
-from simpler_scale.evaluation.executors import ExecutorError, execute_jobs
+from simpler_scale.evaluation.config import config_hash
+from simpler_scale.evaluation.executors import ExecutorError
 from simpler_scale.evaluation.executors.queue import Progress, RunJob, plan_work
 from simpler_scale.evaluation.plan import EpisodeSpec
-from tests.evaluation.commands import WAIT_SECONDS, start, wait_for
+from tests.evaluation.commands import SHORT_EPISODE, WAIT_SECONDS, start, wait_for
+from tests.evaluation.test_worker import episode_config
 
 # Not outcomes: timings, and the label of how the asset folder was found (a process that set MS_ASSET_DIR itself
 # reads it back as "MS_ASSET_DIR"; Ray workers started after that inherit it) — the folder is the same.
@@ -42,7 +43,8 @@ def ray_cluster():
 
 
 def make_job(tmp_path, name: str, policy: str, method: str, episodes: range, checkpoint: str) -> RunJob:
-    config = {**resolve(policy), "checkpoint": checkpoint, "method": method}
+    """A run of shortened episodes, as tests/evaluation/test_worker.py plays them."""
+    config = {**episode_config(policy, method), "checkpoint": checkpoint}
     return RunJob(config, config_hash(config, method, checkpoint), tmp_path / name,
                   [EpisodeSpec("carrot", i, 0) for i in episodes])
 
@@ -54,21 +56,30 @@ def comparable(rows: list[dict]) -> list[dict]:
 
 @pytest.mark.sim
 @pytest.mark.slow
-def test_ray_rows_equal_local_rows_and_a_local_run_resumes_on_ray(tmp_path, ray_cluster):
-    """A folder begun locally (episode 2) and resumed on Ray (episodes 0 and 1, one per worker); Ray's rows equal
-    the one-at-a-time rows tests/evaluation/test_worker.py plays on the local path (one recording per session)."""
+def test_a_local_run_resumed_by_the_cli_on_ray_gives_the_rows_of_one_at_a_time(tmp_path, ray_cluster):
+    """A folder begun locally (episode 2) and resumed by ``run --executor ray`` (episodes 0 and 1, one per worker):
+    Ray's rows equal the one-at-a-time rows tests/evaluation/test_worker.py plays on the local path (one recording
+    per session), the hash is the same across executors, and the driver wrote every episode's steps. Ray → local is
+    the Ctrl-C test's resume."""
+    from simpler_scale.results.steps import read_steps
+    from simpler_scale.run import main
     from tests.evaluation.test_worker import close_held_worker, play_both_ways
 
     local = [result.row for result in play_both_ways("spatialvla", "scale", batch_size=2)[0]]  # episodes 0 and 1
     close_held_worker()  # its env processes are not kept beside the Ray workers
-    mixed = make_job(tmp_path, "mixed", "spatialvla", "scale", range(2, 3), "tiny")
-    assert execute_jobs([mixed], executor="local", progress=False) == 1
-    mixed.specs = [EpisodeSpec("carrot", i, 0) for i in range(3)]  # the same folder, now resumed on Ray
-    assert execute_jobs([mixed], executor="ray", workers=2, progress=False) == 2
-    rows = mixed.store.rows()
-    assert len(rows) == 3 and len({(r["task"], r["episode_id"], r["seed"]) for r in rows}) == 3
+    out = tmp_path / "run"
+    common = ["--policy", "spatialvla", "--checkpoint", "tiny", "--method", "scale", "--tasks", "carrot",
+              "--set", f"env.max_steps={SHORT_EPISODE}", "--out", str(out), "--no-progress"]
+    assert main([*common, "--episodes", "2"]) == 0
+    assert main([*common, "--episodes", "0:3", "--executor", "ray", "--workers", "2"]) == 0
+    assert "executor: ray" in (out / "config.yaml").read_text()
+    rows = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
+    assert sorted(r["episode_id"] for r in rows) == [0, 1, 2]
+    assert len({r["config_hash"] for r in rows}) == 1, "executor and workers are not part of the config hash"
     assert comparable([row for row in rows if row["episode_id"] < 2]) == comparable(local)
     assert all(row["u_mean"] is not None and row["gamma_mean"] != 1.0 for row in rows)  # SCALE sampled on Ray
+    steps = read_steps(out)  # the driver wrote every episode's steps, Ray's and the local one's
+    assert sorted(steps.groupby("episode_id").size().items()) == [(e, SHORT_EPISODE) for e in range(3)]
 
 
 def run_in_thread(executor, job: RunJob):
@@ -131,7 +142,7 @@ def test_ctrl_c_stops_the_ray_workers_keeps_finished_episodes_and_the_run_resume
     from simpler_scale import sweep
 
     path = tmp_path / "sweep.yaml"
-    path.write_text("name: interrupted\ntasks: [carrot]\nepisodes: '0:3'\n"
+    path.write_text(f"name: interrupted\ntasks: [carrot]\nepisodes: '0:3'\nset: {{env.max_steps: {SHORT_EPISODE}}}\n"
                     "runs: [{policy: spatialvla, checkpoint: tiny, methods: [greedy]}]\n")
     out = tmp_path / "out"
     rows = out / "spatialvla_tiny_greedy" / "episodes.jsonl"
@@ -151,22 +162,3 @@ def test_ctrl_c_stops_the_ray_workers_keeps_finished_episodes_and_the_run_resume
     assert sweep.main([str(path), "--out", str(out), "--no-progress"]) == 0  # the rest, on the local executor
     keys = sorted(json.loads(line)["episode_id"] for line in rows.read_text().splitlines())
     assert keys == [0, 1, 2]
-
-
-@pytest.mark.sim
-@pytest.mark.slow
-def test_run_cli_on_ray_then_resumed_locally_with_more_episodes(tmp_path, ray_cluster):
-    from simpler_scale.results.steps import read_steps
-    from simpler_scale.run import main
-
-    out = tmp_path / "run"
-    common = ["--policy", "scripted", "--tasks", "carrot", "--out", str(out), "--no-progress"]
-    assert main([*common, "--episodes", "0:2", "--executor", "ray", "--workers", "2"]) == 0
-    config = (out / "config.yaml").read_text()
-    assert "executor: ray" in config
-    assert main([*common, "--episodes", "0:3"]) == 0  # the local executor continues the Ray run's folder
-    rows = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
-    assert sorted(r["episode_id"] for r in rows) == [0, 1, 2]
-    assert len({r["config_hash"] for r in rows}) == 1, "executor and workers are not part of the config hash"
-    steps = read_steps(out)  # the driver wrote every episode's steps, Ray's and the local one's
-    assert sorted(steps.groupby("episode_id").size().items()) == [(0, 60), (1, 60), (2, 60)]

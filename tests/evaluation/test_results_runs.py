@@ -15,7 +15,7 @@ import pytest
 
 from simpler_scale.results.episodes import COLUMN_TYPES
 from simpler_scale.run import main
-from tests.evaluation.commands import WAIT_SECONDS, wait_for
+from tests.evaluation.commands import SHORT_EPISODE, WAIT_SECONDS, wait_for
 
 pytestmark = [pytest.mark.sim, pytest.mark.slow]  # two short runs: about a minute on two cores
 
@@ -24,7 +24,7 @@ def test_runs_of_different_policies_read_together(tmp_path):
     """The scripted expert (no uncertainty, no model call) next to the tiny SpatialVLA (never succeeds): their
     Parquet files used to disagree on null-typed columns, so reading both failed."""
     expert, model = tmp_path / "expert", tmp_path / "model"
-    common = ["--tasks", "carrot", "--episodes", "0:1", "--no-progress"]
+    common = ["--tasks", "carrot", "--episodes", "0:1", "--set", f"env.max_steps={SHORT_EPISODE}", "--no-progress"]
     assert main(["--policy", "scripted", *common, "--out", str(expert)]) == 0
     assert main(["--policy", "spatialvla", "--checkpoint", "tiny", *common, "--out", str(model)]) == 0
     files = [expert / "episodes.parquet", model / "episodes.parquet"]
@@ -40,7 +40,7 @@ def test_runs_of_different_policies_read_together(tmp_path):
 def test_ctrl_c_during_a_recorded_episode_leaves_only_its_partial_file_and_resume_redoes_it(tmp_path):
     out = tmp_path / "run"
     args = [sys.executable, "-m", "simpler_scale.run", "--policy", "scripted", "--tasks", "cube", "--episodes", "0:2",
-            "--record", "--out", str(out), "--no-progress"]
+            "--set", f"env.max_steps={SHORT_EPISODE}", "--record", "--out", str(out), "--no-progress"]
     recordings = out / "recordings" / "cube"
     process = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     wait_for(f"a recording being written in {recordings}", lambda: list(recordings.glob("*.rrd.partial")), process)

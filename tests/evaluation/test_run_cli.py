@@ -12,7 +12,7 @@ import pytest
 import yaml
 
 from simpler_scale.run import main
-from tests.evaluation.commands import rows, signal_after_first_episode, start, wait_for
+from tests.evaluation.commands import SHORT_EPISODE, rows, signal_after_first_episode, start, wait_for
 
 pytestmark = pytest.mark.sim
 
@@ -105,7 +105,7 @@ def test_other_configuration_in_the_same_folder_is_refused(demo_run, capsys):
     assert "method: 'scale' → 'greedy'" in capsys.readouterr().err
 
 
-SCRIPTED_CARROT = ["--policy", "scripted", "--tasks", "carrot", "--out"]
+SCRIPTED_CARROT = ["--policy", "scripted", "--tasks", "carrot", "--set", f"env.max_steps={SHORT_EPISODE}", "--out"]
 COMPARED = ["task", "episode_id", "seed", "success", "first_success_step", "any_grasped", "any_consecutive_grasp",
             "steps", "config_hash"]
 

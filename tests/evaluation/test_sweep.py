@@ -17,6 +17,7 @@ from simpler_scale.evaluation.cli import claim_folders, take_folders
 from simpler_scale.evaluation.executors.queue import plan_work, replica_key, take_next
 from simpler_scale.results.episodes import ROW_COLUMNS
 from tests.evaluation.commands import (
+    SHORT_EPISODE,
     assert_refuses_an_asset_dir_without_the_assets,
     rows,
     signal_after_first_episode,
@@ -176,6 +177,7 @@ def test_smoke_sweep_end_to_end_then_resumes_with_nothing_to_play(tmp_path, capf
 
     smoke = yaml.safe_load((REPO / "configs" / "sweeps" / "smoke.yaml").read_text())
     smoke["runs"] = smoke["runs"][:1]  # SpatialVLA only: keeps the test short; the pi0-FAST entry is the same path
+    smoke["set"] = {**smoke["set"], "env.max_steps": SHORT_EPISODE}
     path = write_sweep(tmp_path, smoke)
     out = tmp_path / "smoke"
     assert sweep.main([str(path), "--out", str(out), "--no-progress"]) == 0
@@ -196,7 +198,7 @@ def test_smoke_sweep_end_to_end_then_resumes_with_nothing_to_play(tmp_path, capf
     assert compare_main([str(out / "spatialvla_tiny_greedy"), str(out / "spatialvla_tiny_scale")]) == 0
 
 
-SCRIPTED_SWEEP = {"name": "scripted", "tasks": ["carrot"], "episodes": "0:3",
+SCRIPTED_SWEEP = {"name": "scripted", "tasks": ["carrot"], "episodes": "0:3", "set": {"env.max_steps": SHORT_EPISODE},
                   "runs": [{"policy": "scripted", "methods": ["greedy"]}]}
 
 

@@ -13,6 +13,7 @@ from simpler_scale.evaluation.executors.queue import replica_key
 from simpler_scale.evaluation.plan import EpisodeSpec, batches
 from simpler_scale.evaluation.worker import EpisodeWorker, RunIdentity, policy_settings
 from simpler_scale.results.episodes import ROW_COLUMNS
+from tests.evaluation.commands import EXPERT_EPISODE, SHORT_EPISODE
 
 IDENTITY = RunIdentity(policy="scripted", checkpoint="privileged", method="greedy", config_hash="test",
                        asset_source="test")
@@ -96,13 +97,22 @@ def free_the_held_worker_after_this_module():
     close_held_worker()
 
 
+def episode_config(policy: str, method: str) -> dict:
+    """The config of a shortened test run of ``policy`` (its tiny model) with ``method``: ``SHORT_EPISODE`` steps, or
+    ``EXPERT_EPISODE`` for the scripted expert, whose successes are tested."""
+    config = resolve(policy)
+    steps = EXPERT_EPISODE if policy == "scripted" else SHORT_EPISODE
+    return {**config, "checkpoint": "tiny" if policy != "scripted" else None, "method": method,
+            "env": {**config["env"], "max_steps": steps}}
+
+
 @functools.cache
 def play_both_ways(policy: str, method: str, batch_size: int, task: str = "carrot"):
     """The same specs played one at a time and as one batch, by one worker (so both share its envs), with the row
     identity a run of that config writes. Played once per session: tests/results/test_steps.py compares the steps
     of the very runs the rows are compared on here, and tests/evaluation/test_ray_executor.py the Ray executor's
-    rows with the one-at-a-time ones."""
-    config = {**resolve(policy), "checkpoint": "tiny" if policy != "scripted" else None, "method": method}
+    rows with the one-at-a-time ones. Episodes are shortened (``episode_config``): equal rows need no full episode."""
+    config = episode_config(policy, method)
     specs = [EpisodeSpec(task, episode_id, 0) for episode_id in range(batch_size)]
     worker = held_worker(config, batch_size)
     identity = RunIdentity(policy, worker.policy.checkpoint, method, config_hash(config, method, config["checkpoint"]),
@@ -124,16 +134,16 @@ def play_both_ways(policy: str, method: str, batch_size: int, task: str = "carro
     ("pi0fast", "greedy", 2), ("pi0fast", "sampling", 2), ("pi0fast", "scale", 4)])
 def test_a_batch_gives_the_rows_of_one_at_a_time(policy, method, batch_size):
     """Every (backbone, method) batched; one of them at B = 4 (each played episode costs seconds: B = 4 everywhere
-    was most of the suite's time). Ordered so that consecutive cases share a worker (``held_worker``)."""
+    was most of the suite's time; the scripted expert plays at B = 2 below). Ordered so that consecutive cases share a worker (``held_worker``)."""
     assert_rows_equal(*play_both_ways(policy, method, batch_size=batch_size))
 
 
 @pytest.mark.sim
 @pytest.mark.slow
 def test_the_scripted_expert_keeps_its_successes_batched():
-    sequential, batched = play_both_ways("scripted", "greedy", batch_size=4)
+    sequential, batched = play_both_ways("scripted", "greedy", batch_size=2)
     assert_rows_equal(sequential, batched)
-    assert sum(r.row["success"] for r in batched) >= 3
+    assert all(r.row["success"] for r in batched), "the expert solves carrot 0-1 batched too"
 
 
 @pytest.mark.sim

@@ -23,7 +23,7 @@ from simpler_scale.evaluation.config import build_run_method, resolve
 from simpler_scale.results.episodes import ResultsStore
 from simpler_scale.results.folder import STEPS_FOLDER
 from simpler_scale.results.steps import STEPS_SCHEMA, TOKEN_COLUMNS, StepsStore, part_name, read_steps
-from tests.evaluation.commands import wait_for
+from tests.evaluation.commands import SHORT_EPISODE, wait_for
 from tests.policies.test_methods_on_policies import observations
 
 EPISODE = {"policy": "spatialvla", "checkpoint": "tiny", "method": "scale", "task": "carrot", "episode_id": 3,
@@ -218,7 +218,7 @@ def test_the_steps_of_an_episode_do_not_depend_on_the_batch_size(tmp_path):
             store.write(result.row, result.steps)
             assert p_max_mean(s.trace for s in result.steps) == result.row["p_max_mean"]
         tables[batch_size] = read_steps(tmp_path / f"b{batch_size}")
-    assert len(tables[1]) == 120 and tables[1]["model_call"].all()
+    assert len(tables[1]) == 2 * SHORT_EPISODE and tables[1]["model_call"].all()
     tokens = {b: table.explode(list(TOKEN_COLUMNS), ignore_index=True).infer_objects() for b, table in tables.items()}
     assert tokens[2]["token_id"].tolist() == tokens[1]["token_id"].tolist()  # the same decisions, token by token
     # a batched forward pass is not bitwise equal to B single ones: its float32 sums may differ in the last digits
@@ -228,10 +228,10 @@ def test_the_steps_of_an_episode_do_not_depend_on_the_batch_size(tmp_path):
 @pytest.mark.sim
 @pytest.mark.slow
 def test_a_real_run_killed_mid_way_resumes_with_every_step_once(tmp_path):
-    """The scripted expert on cube episodes 0-2: kill -9 after the first episode, resume, read the table."""
+    """The scripted expert on shortened cube episodes 0-2: kill -9 after the first episode, resume, read the table."""
     out = tmp_path / "run"
     args = [sys.executable, "-m", "simpler_scale.run", "--policy", "scripted", "--tasks", "cube", "--episodes", "0:3",
-            "--out", str(out), "--no-progress"]
+            "--set", f"env.max_steps={SHORT_EPISODE}", "--out", str(out), "--no-progress"]
     process = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
     wait_for(f"a finished episode in {out}", lambda: ResultsStore(out).rows(), process)
     os.killpg(process.pid, signal.SIGKILL)
@@ -244,10 +244,10 @@ def test_a_real_run_killed_mid_way_resumes_with_every_step_once(tmp_path):
     rows = ResultsStore(out).rows()
     assert sorted(r["episode_id"] for r in rows) == [0, 1, 2] and rows[: len(finished)] == finished
     frame = pd.read_parquet(out / STEPS_FOLDER)
-    assert len(frame) == 3 * 60 and not frame.duplicated(["task", "episode_id", "seed", "step"]).any()
+    assert len(frame) == 3 * SHORT_EPISODE and not frame.duplicated(["task", "episode_id", "seed", "step"]).any()
     assert sorted(p.name for p in (out / STEPS_FOLDER).iterdir()) == [part_name("cube", e, 0) for e in range(3)]
     assert not frame["model_call"].any() and frame[["u", "gamma", "token_u"]].isna().all().all()
     assert all(pq.read_schema(p).equals(STEPS_SCHEMA) for p in (out / STEPS_FOLDER).iterdir())
     episodes = pd.read_parquet(out / "episodes.parquet")
-    last = frame[frame["step"] == 59].set_index("episode_id")["success"]
+    last = frame[frame["step"] == SHORT_EPISODE - 1].set_index("episode_id")["success"]
     assert (episodes.set_index("episode_id")["success"] == last).all() and episodes["p_max_mean"].isna().all()
