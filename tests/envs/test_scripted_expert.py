@@ -102,5 +102,5 @@ def test_expert_solves_an_episode_within_the_step_limit(bridge_envs, name):
     assert outcome.steps == TASKS[name].max_steps == len(steps)
     assert outcome.first_success_step == next(i for i, _, success in steps if success)
     assert all(np.abs(action[:3]).max() <= expert.config.max_translation + 1e-9 for _, action, _ in steps)
-    with pytest.raises(RuntimeError, match="SIMPLER's limit"):
+    with pytest.raises(RuntimeError, match=f"already ran its {TASKS[name].max_steps} steps"):
         env.step(np.r_[0, 0, 0, 0, 0, 0, 1.0])  # SIMPLER's limit is enforced by our env, not ManiSkill's
