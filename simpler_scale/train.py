@@ -1,5 +1,6 @@
 """Train the reference VLA: ``python -m simpler_scale.train --data DIR --out CKPT [--steps 3000] [--tasks all]
-[--init CKPT] [--size small] [--batch-size 16] [--lr 1e-3] [--no-op-weight 1] [--seed 0]``.
+[--init CKPT] [--size small] [--batch-size 16] [--lr 1e-3] [--no-op-weight 1] [--label-kernel 0] [--shift 0]
+[--seed 0]``.
 
 Behaviour cloning of the SpatialVLA architecture on a ``simpler_scale.demos`` folder, on the CPU
 (``simpler_scale.reference.training``). CKPT becomes a checkpoint folder in the official layout (``--policy
@@ -38,15 +39,22 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--lr", type=float, default=1e-3, help="peak learning rate (AdamW, warm-up then cosine)")
     parser.add_argument("--no-op-weight", type=float, default=1.0,
                         help="loss weight of the expert's no-op frames (waits, holds; default 1: plain cross-entropy)")
+    parser.add_argument("--label-kernel", type=float, default=0.0,
+                        help="σ of soft targets over nearby translation / rotation bins, in normalised units "
+                             "(default 0: one-hot)")
+    parser.add_argument("--shift", type=int, default=0,
+                        help="random image shift of up to this many pixels per sample (default 0: none)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the initial weights and the batches")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     parser.add_argument("--no-progress", action="store_true", help="log lines only, no progress bar")
     args = parser.parse_args(argv)
-    for name, minimum in (("steps", 1), ("batch_size", 1), ("seed", 0)):
+    for name, minimum in (("steps", 1), ("batch_size", 1), ("seed", 0), ("shift", 0)):
         if getattr(args, name) < minimum:
             parser.error(f"--{name.replace('_', '-')} must be >= {minimum}, got {getattr(args, name)}")
     if not args.lr > 0:
         parser.error(f"--lr must be > 0, got {args.lr}")
+    if args.label_kernel < 0:
+        parser.error(f"--label-kernel must be >= 0, got {args.label_kernel}")
     if not 0 < args.no_op_weight <= 1:
         parser.error(f"--no-op-weight must be in (0, 1], got {args.no_op_weight}")
     if args.threads:
@@ -59,7 +67,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         settings = TrainSettings(str(args.data.resolve()), tasks, args.steps, args.batch_size, args.lr,
                                  seed=args.seed, init=str(args.init.resolve()) if args.init else None,
-                                 no_op_weight=args.no_op_weight, size=MODEL_SIZES[args.size])
+                                 no_op_weight=args.no_op_weight, size=MODEL_SIZES[args.size],
+                                 label_kernel=args.label_kernel, shift=args.shift)
         out = prepare_folder(args.out)
         resumed = (out / STATE / "state.json").exists()
         with tqdm(total=args.steps, unit="step", disable=args.no_progress, file=sys.stderr) as bar:

@@ -36,6 +36,7 @@ from policies.spatialvla.processing import (
     ACTION_TOKEN,
     IMAGE_TOKEN,
     ROTATION_AXES,
+    TOKENS_PER_STEP,
     TRANSLATION_AXES,
     ActionStatistics,
     SpatialVLAProcessor,
@@ -104,6 +105,8 @@ class TrainSettings:
     init: str | None = None  # a checkpoint to fine-tune (keeps its tokenisation)
     no_op_weight: float = 1.0  # loss weight of the expert's no-op frames (Frames.no_ops); 1: plain cross-entropy
     size: ModelSize = field(default_factory=ModelSize)
+    label_kernel: float = 0.0  # σ of the soft targets over nearby bins, in normalised action units; 0: one-hot
+    shift: int = 0  # random image shift of up to this many pixels per sample (edge-padded crop); 0: none
 
 
 class TrainingError(ValueError):
@@ -177,13 +180,55 @@ def learning_rate(settings: TrainSettings, step: int) -> float:
     return settings.learning_rate * (0.1 + 0.45 * (1 + math.cos(math.pi * min(progress, 1.0))))
 
 
+def shifted(images: np.ndarray, shift: int, rng: np.random.Generator) -> np.ndarray:
+    """Each image moved by up to ``shift`` pixels each way (edge-padded, then cropped back): the camera's small
+    offsets between samples, which keep the gripper–object geometry the action depends on (DrQ-style)."""
+    if not shift:
+        return images
+    size = images.shape[1]
+    padded = np.pad(images, ((0, 0), (shift, shift), (shift, shift), (0, 0)), mode="edge")
+    offsets = rng.integers(0, 2 * shift + 1, (len(images), 2))
+    return np.stack([padded[i, dy:dy + size, dx:dx + size] for i, (dy, dx) in enumerate(offsets)])
+
+
+class SoftTargets:
+    """Targets that spread each translation / rotation label over the bins whose decoded values lie near the label's
+    (a Gaussian kernel of width σ in normalised action units): a one-hot target over a 4096-bin grid says nothing
+    about which wrong bins are nearly right, so direction is learnt from very few frames per bin."""
+
+    def __init__(self, processor: SpatialVLAProcessor, sigma: float, vocabulary: int):
+        tokenizer = processor.action_tokenizer
+        self.sigma, self.vocabulary = sigma, vocabulary
+        self.blocks = []
+        for factor, columns in ((0, slice(0, 3)), (1, slice(3, 6))):
+            block = tokenizer.slices[factor]
+            ids = np.zeros((block.stop - block.start, 3), dtype=np.int64)
+            ids[:, factor] = np.arange(block.start, block.stop)
+            values = torch.from_numpy(tokenizer.decode(ids.reshape(-1))[:, columns]).float()
+            self.blocks.append((block, values))
+
+    def __call__(self, labels: torch.Tensor) -> torch.Tensor:
+        """(B, A) label ids → (B, A, V) target distributions (the gripper's stay one-hot)."""
+        targets = F.one_hot(labels, self.vocabulary).float()
+        for factor, (block, values) in enumerate(self.blocks):
+            ids = labels[:, factor::TOKENS_PER_STEP]
+            distance = torch.cdist(values[ids - block.start].flatten(0, 1), values).square()
+            kernel = torch.softmax(-distance / (2 * self.sigma**2), dim=-1).view(*ids.shape, -1)
+            targets[:, factor::TOKENS_PER_STEP] = 0.0
+            targets[:, factor::TOKENS_PER_STEP, block.start:block.stop] = kernel
+        return targets
+
+
 def loss_and_accuracy(model: SpatialVLAModel, processor: SpatialVLAProcessor, images: np.ndarray,
                       prompts: list[torch.Tensor], labels: torch.Tensor,
-                      weights: torch.Tensor | None = None) -> tuple[torch.Tensor, float]:
-    """Cross-entropy over the action tokens, each sample's mean weighted by ``weights`` (None: all equal)."""
+                      weights: torch.Tensor | None = None,
+                      soft_targets: SoftTargets | None = None) -> tuple[torch.Tensor, float]:
+    """Cross-entropy over the action tokens (against ``soft_targets`` of the labels if given), each sample's mean
+    weighted by ``weights`` (None: all equal)."""
     features = model.image_features(processor.pixels_of_resized(images), processor.intrinsic)
     logits = model.teacher_forced_logits(prompts, features, labels)
-    per_token = F.cross_entropy(logits.flatten(0, 1).float(), labels.flatten(), reduction="none")
+    targets = labels.flatten() if soft_targets is None else soft_targets(labels).flatten(0, 1)
+    per_token = F.cross_entropy(logits.flatten(0, 1).float(), targets, reduction="none")
     per_sample = per_token.view(labels.shape).mean(dim=1)
     loss = per_sample.mean() if weights is None else (per_sample * weights).sum() / weights.sum()
     accuracy = float((logits.argmax(-1) == labels).float().mean())
@@ -217,7 +262,7 @@ def restore_state(folder: Path, model: SpatialVLAModel, optimizer: torch.optim.O
     if not path.exists():
         return 0
     state = json.loads(path.read_text())
-    recorded = state["settings"]
+    recorded = asdict(TrainSettings(data="", tasks=None, steps=1)) | state["settings"]  # a later setting: its default
     if {k: v for k, v in recorded.items() if k != "steps"} != {k: v for k, v in settings_record(settings).items()
                                                               if k != "steps"}:
         changed = sorted(k for k, v in settings_record(settings).items() if recorded.get(k) != v and k != "steps")
@@ -263,6 +308,8 @@ def train(out: Path, settings: TrainSettings, on_step: Callable[[dict], None] = 
     # argmax wherever the direction is uncertain
     weights = torch.from_numpy(np.where(frames.no_ops(), settings.no_op_weight, 1.0).astype(np.float32))
     prompts = {text: processor.prompt_ids(text) for text in set(frames.instructions)}
+    soft_targets = (SoftTargets(processor, settings.label_kernel, model.config.text.vocab_size)
+                    if settings.label_kernel else None)
     model.train().requires_grad_(True)
     optimizer = torch.optim.AdamW(model.parameters(), lr=settings.learning_rate, weight_decay=settings.weight_decay)
     out.mkdir(parents=True, exist_ok=True)
@@ -273,9 +320,10 @@ def train(out: Path, settings: TrainSettings, on_step: Callable[[dict], None] = 
             index = batch_indices(len(frames), settings.batch_size, settings.seed, step)
             for group in optimizer.param_groups:
                 group["lr"] = learning_rate(settings, step)
-            loss, accuracy = loss_and_accuracy(model, processor, frames.images[index],
+            images = shifted(frames.images[index], settings.shift, np.random.default_rng((settings.seed, step, 1)))
+            loss, accuracy = loss_and_accuracy(model, processor, images,
                                                [prompts[text] for text in frames.instructions[index]], labels[index],
-                                               weights[index])
+                                               weights[index], soft_targets)
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)

@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -19,10 +20,12 @@ from simpler_scale.reference.training import (
     LOG,
     MODEL_SIZES,
     STATE,
+    SoftTargets,
     TrainSettings,
     fit_gaussians,
     loss_and_accuracy,
     new_model,
+    shifted,
     token_labels,
     train,
 )
@@ -78,18 +81,54 @@ def test_the_no_op_weight_weights_each_sample_of_the_loss(demo_folder):
         (separate[0] + 0.2 * separate[1] + separate[2]) / 2.2, rel=1e-5)
 
 
+def test_soft_targets_put_most_mass_on_the_label_and_spread_the_rest_over_nearby_bins(demo_folder):
+    frames = read_frames(demo_folder)
+    trained = new_model(frames, TrainSettings(str(demo_folder), None, 1).size, seed=0)
+    processor, vocabulary = trained.processor, trained.model.config.text.vocab_size
+    labels = token_labels(frames, processor)[:8]
+    targets = SoftTargets(processor, 0.1, vocabulary)(labels)
+    assert targets.shape == (8, 12, vocabulary)
+    torch.testing.assert_close(targets.sum(-1), torch.ones(8, 12))
+    tokenizer = processor.action_tokenizer
+    for factor, block in enumerate(tokenizer.slices):
+        rows = targets[:, factor::3]
+        assert torch.all(rows[..., :block.start] == 0) and torch.all(rows[..., block.stop:] == 0)  # its own block
+        assert torch.equal(rows.argmax(-1), labels[:, factor::3])  # the label's bin weighs most
+    assert torch.equal(targets[:, 2::3], torch.nn.functional.one_hot(labels[:, 2::3], vocabulary).float())
+    translation = tokenizer.slices[0]
+    label, target = int(labels[0, 0]), targets[0, 0, translation.start:translation.stop]
+    xyz = tokenizer.decode(np.array([[t, 0, 0] for t in range(translation.start, translation.stop)]).ravel())[:, :3]
+    distance = torch.from_numpy(np.linalg.norm(xyz - xyz[label - translation.start], axis=1))
+    assert target.max() < 0.9 and target[distance < 0.3].sum() > 0.9  # spread over the nearby bins, not one-hot
+    assert target[distance > 0.6].max() < 1e-6
+    sharp = SoftTargets(processor, 1e-4, vocabulary)(labels)  # a tiny σ is the one-hot target
+    torch.testing.assert_close(sharp, torch.nn.functional.one_hot(labels, vocabulary).float())
+
+
+def test_a_shift_moves_each_image_by_at_most_the_given_pixels():
+    images = np.random.default_rng(0).integers(0, 255, (6, 16, 16, 3), dtype=np.uint8)
+    assert shifted(images, 0, np.random.default_rng(1)) is images
+    moved = shifted(images, 2, np.random.default_rng(1))
+    assert moved.shape == images.shape and not np.array_equal(moved, images)
+    for image, original in zip(moved, images, strict=True):  # the centre of each is the original's, offset ≤ 2
+        assert any(np.array_equal(image[2 + dy:14 + dy, 2 + dx:14 + dx], original[2:14, 2:14])
+                   for dy in range(-2, 3) for dx in range(-2, 3))
+    np.testing.assert_array_equal(moved, shifted(images, 2, np.random.default_rng(1)))  # seeded
+
+
 def test_an_interrupted_run_resumes_to_the_same_weights(demo_folder, tmp_path):
     straight, resumed = tmp_path / "straight", tmp_path / "resumed"
-    train(straight, settings(demo_folder, 6), save_every=100)
+    six = replace(settings(demo_folder, 6), label_kernel=0.1, shift=2)  # soft targets and shifts resume as well
+    train(straight, six, save_every=100)
 
     def interrupt(record):
         if record["step"] == 4:
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        train(resumed, settings(demo_folder, 6), interrupt, log_every=2, save_every=2)
+        train(resumed, six, interrupt, log_every=2, save_every=2)
     assert json.loads((resumed / STATE / "state.json").read_text())["step"] == 2  # saved at 2, stopped at 4
-    train(resumed, settings(demo_folder, 6))
+    train(resumed, six)
     first, second = load_file(str(straight / "model.safetensors")), load_file(str(resumed / "model.safetensors"))
     assert first.keys() == second.keys()
     for name in first:
@@ -105,7 +144,7 @@ def test_the_command_trains_the_named_size_and_refuses_bad_settings(demo_folder,
     vision = json.loads((tmp_path / "base" / "config.json").read_text())["vision_config"]
     base = MODEL_SIZES["base"]
     assert (vision["hidden_size"], vision["num_hidden_layers"]) == (base.vision_width, base.vision_layers)
-    for flag, value in (("--size", "huge"), ("--no-op-weight", "0")):
+    for flag, value in (("--size", "huge"), ("--no-op-weight", "0"), ("--label-kernel", "-1"), ("--shift", "-1")):
         result = subprocess.run([*command, "--out", str(tmp_path / "refused"), flag, value],
                                 capture_output=True, text=True, timeout=120)
         assert result.returncode == 2 and flag in result.stderr and not (tmp_path / "refused").exists()
