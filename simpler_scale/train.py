@@ -1,6 +1,6 @@
 """Train the reference VLA: ``python -m simpler_scale.train --data DIR --out CKPT [--steps 3000] [--tasks all]
 [--init CKPT] [--size small] [--batch-size 16] [--lr 1e-3] [--no-op-weight 1] [--label-kernel 0] [--shift 0]
-[--seed 0]``.
+[--scene-weight 0] [--action-rows 0] [--seed 0]``.
 
 Behaviour cloning of the SpatialVLA architecture on a ``simpler_scale.demos`` folder, on the CPU
 (``simpler_scale.reference.training``). CKPT becomes a checkpoint folder in the official layout (``--policy
@@ -44,6 +44,12 @@ def main(argv: list[str] | None = None) -> int:
                              "(default 0: one-hot)")
     parser.add_argument("--shift", type=int, default=0,
                         help="random image shift of up to this many pixels per sample (default 0: none)")
+    parser.add_argument("--scene-weight", type=float, default=0.0,
+                        help="weight of the auxiliary target of the end effector's and objects' positions "
+                             "(default 0: none)")
+    parser.add_argument("--action-rows", type=float, default=0.0,
+                        help="length scale, in normalised units, of the action tokens' initial rows made smooth in "
+                             "action space (default 0: random rows; ignored with --init)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the initial weights and the batches")
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     parser.add_argument("--no-progress", action="store_true", help="log lines only, no progress bar")
@@ -53,8 +59,9 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"--{name.replace('_', '-')} must be >= {minimum}, got {getattr(args, name)}")
     if not args.lr > 0:
         parser.error(f"--lr must be > 0, got {args.lr}")
-    if args.label_kernel < 0:
-        parser.error(f"--label-kernel must be >= 0, got {args.label_kernel}")
+    for name in ("label_kernel", "scene_weight", "action_rows"):
+        if getattr(args, name) < 0:
+            parser.error(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     if not 0 < args.no_op_weight <= 1:
         parser.error(f"--no-op-weight must be in (0, 1], got {args.no_op_weight}")
     if args.threads:
@@ -68,7 +75,8 @@ def main(argv: list[str] | None = None) -> int:
         settings = TrainSettings(str(args.data.resolve()), tasks, args.steps, args.batch_size, args.lr,
                                  seed=args.seed, init=str(args.init.resolve()) if args.init else None,
                                  no_op_weight=args.no_op_weight, size=MODEL_SIZES[args.size],
-                                 label_kernel=args.label_kernel, shift=args.shift)
+                                 label_kernel=args.label_kernel, shift=args.shift, scene_weight=args.scene_weight,
+                                 action_rows=args.action_rows)
         out = prepare_folder(args.out)
         resumed = (out / STATE / "state.json").exists()
         with tqdm(total=args.steps, unit="step", disable=args.no_progress, file=sys.stderr) as bar:

@@ -9,7 +9,9 @@ index), ``instruction``, ``image`` (PNG bytes of the S×S RGB image exactly as t
 frame resized with area interpolation), ``action`` (7 float32: the expert's corrective label in the model's action
 space — base-frame Δxyz in metres, roll/pitch/yaw Δ (static xyz), gripper openness 1 open / 0 closed) and
 ``executed`` (7 float32: the env action actually applied, label plus injected noise, in the env's convention) and
-``layout`` (14 float64: the demo's start placement, ``envs.layouts.Layout`` xyz (2, 3) then quat (2, 4), flattened).
+``layout`` (14 float64: the demo's start placement, ``envs.layouts.Layout`` xyz (2, 3) then quat (2, 4), flattened)
+and ``scene`` (9 float32: the end effector's, the source's and the target's positions in the robot base frame at
+this step: privileged state that training may use as an auxiliary target, never as an input).
 Only successful demonstrations are kept; a shard whose demos all failed has no rows.
 """
 
@@ -27,13 +29,15 @@ import pyarrow.parquet as pq
 
 from simpler_scale.results.folder import write_atomically
 
+FORMAT = "simpler_scale demonstrations v2 (see simpler_scale/reference/dataset.py)"
+"""meta.json's ``format``: v2 added the ``scene`` column; a v1 folder is refused with a hint to remake it."""
 META_FILE = "meta.json"
 STATISTICS_FILE = "statistics.json"
 SHARDS = "shards"
 SCHEMA = pa.schema([("task", pa.string()), ("demo", pa.int32()), ("frame", pa.int32()),
                     ("instruction", pa.string()), ("image", pa.binary()),
                     ("action", pa.list_(pa.float32(), 7)), ("executed", pa.list_(pa.float32(), 7)),
-                    ("layout", pa.list_(pa.float64(), 14))])
+                    ("layout", pa.list_(pa.float64(), 14)), ("scene", pa.list_(pa.float32(), 9))])
 GRIPPER_MASK = [True] * 6 + [False]
 """The gripper openness is already in [0, 1] and is not normalised (as in the Bridge statistics)."""
 
@@ -52,13 +56,14 @@ class Frames:
     instructions: np.ndarray  # (N,) str
     images: np.ndarray  # (N, S, S, 3) uint8
     actions: np.ndarray  # (N, 7) float32
+    scene: np.ndarray  # (N, 3, 3) float32: end effector, source, target xyz in the base frame
 
     def __len__(self) -> int:
         return len(self.frames)
 
     def select(self, keep: np.ndarray) -> Frames:
         return Frames(self.tasks[keep], self.demos[keep], self.frames[keep], self.instructions[keep],
-                      self.images[keep], self.actions[keep])
+                      self.images[keep], self.actions[keep], self.scene[keep])
 
     def demo_starts(self) -> np.ndarray:
         """(N,) bool: the first frame of each demonstration."""
@@ -125,6 +130,9 @@ def read_frames(folder: Path, tasks: list[str] | None = None) -> Frames:
     if not (folder / STATISTICS_FILE).exists():
         raise DatasetError(f"{folder} is unfinished (no {STATISTICS_FILE}); rerun the same "
                            f"python -m simpler_scale.demos command to complete it")
+    if meta.get("format") != FORMAT:
+        raise DatasetError(f"{folder} was made by an older simpler_scale ({meta.get('format')!r}); remake it with "
+                           f"python -m simpler_scale.demos")
     unknown = sorted(set(tasks or ()) - set(meta["tasks"]))
     if unknown:
         raise DatasetError(f"{folder} has no demonstrations of {', '.join(unknown)} (it has {', '.join(meta['tasks'])})")
@@ -137,7 +145,8 @@ def read_frames(folder: Path, tasks: list[str] | None = None) -> Frames:
     images = np.stack([decode_image(png) for png in table["image"].to_pylist()])
     return Frames(np.asarray(table["task"].to_pylist()), np.asarray(table["demo"].to_numpy()),
                   np.asarray(table["frame"].to_numpy()), np.asarray(table["instruction"].to_pylist()), images,
-                  np.asarray(table["action"].to_pylist(), dtype=np.float32))
+                  np.asarray(table["action"].to_pylist(), dtype=np.float32),
+                  np.asarray(table["scene"].to_pylist(), dtype=np.float32).reshape(-1, 3, 3))
 
 
 def _read_shards(folder: Path, columns: list[str] | None = None) -> pa.Table:

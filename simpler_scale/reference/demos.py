@@ -27,6 +27,7 @@ from envs.tasks import TASKS, get_task
 from policies.bridge_io import from_env_action
 from policies.scripted.expert import ExpertConfig, ScriptedExpert
 from simpler_scale.reference.dataset import (
+    FORMAT,
     META_FILE,
     STATISTICS_FILE,
     DatasetError,
@@ -83,12 +84,20 @@ def play_demo(env, task_name: str, demo: int, settings: DemoSettings) -> list[di
         rows.append({"task": task.name, "demo": demo, "frame": step, "instruction": observation.instruction,
                      "image": encode_image(resize(observation.image, settings.image_size)),
                      "action": from_env_action(label).astype(np.float32).tolist(),
-                     "executed": executed.astype(np.float32).tolist(), "layout": placement})
+                     "executed": executed.astype(np.float32).tolist(), "layout": placement,
+                     "scene": scene_positions(observation)})
         observation, info = env.step(executed)
         held = held + 1 if info.success else 0
         if held >= settings.hold_steps:
             return rows
     return rows if info.success else None
+
+
+def scene_positions(observation) -> list[float]:
+    """The end effector's, the source's and the target's xyz in the base frame (the expert's privileged view)."""
+    extras = observation.extras
+    return np.concatenate([observation.ee_pose[:3], extras["source_pose"][:3], extras["target_pose"][:3]]
+                          ).astype(np.float32).tolist()
 
 
 def make_shard(folder: Path, task_name: str, shard: int, settings: DemoSettings, env) -> tuple[int, int]:
@@ -134,7 +143,10 @@ def check_resumable(folder: Path, settings: DemoSettings) -> None:
     """A folder started by another command refuses to be mixed with this one's data."""
     if not (Path(folder) / META_FILE).exists():
         return
-    recorded = read_meta(folder)["settings"]
+    meta = read_meta(folder)
+    if meta.get("format") != FORMAT:
+        raise DatasetError(f"{folder} was made by an older simpler_scale ({meta.get('format')!r}); use another --out")
+    recorded = meta["settings"]
     recorded["tasks"] = tuple(recorded["tasks"])
     if recorded != asdict(settings):
         changed = sorted(key for key in recorded if recorded[key] != asdict(settings).get(key))
@@ -148,7 +160,7 @@ def generate(folder: Path, settings: DemoSettings, workers: int) -> Iterator[tup
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     write_json(folder / META_FILE, {"settings": asdict(settings), "tasks": list(settings.tasks),
-                                    "format": "simpler_scale demonstrations v1 (see simpler_scale/reference/dataset.py)"})
+                                    "format": FORMAT})
     jobs = [(str(folder), task, shard, asdict(settings)) for task, shard in pending(folder, settings)]
     for name in WORKER_THREADS:
         os.environ.setdefault(name, "1")

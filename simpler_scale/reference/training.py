@@ -7,7 +7,9 @@ equal-probability bins of a Gaussian fitted to the normalised data (SpatialVLA's
 processor config. The loss is next-token cross-entropy on the 12 action tokens (a 4-step chunk of
 [translation, rotation, gripper]) given the image and instruction, computed in one teacher-forced pass that equals
 the policy's own prefill + decoding (tested). Fine-tuning (``--init``) keeps the initial checkpoint's tokenisation,
-so its tokens keep their meaning.
+so its tokens keep their meaning. Two optional aids, off by default, speed up learning where the model reads the
+scene: action tokens whose initial rows are smooth in action space (``smooth_action_rows``) and an auxiliary target
+of the gripper's and objects' positions (``SceneTarget``, training only).
 
 OUT holds the checkpoint in the official layout (readable by ``policies.spatialvla.load``), ``train_log.jsonl``
 (one line per logged step) and ``train_state/`` (weights, AdamW moments and position, safetensors and JSON: no
@@ -20,7 +22,8 @@ import json
 import math
 import os
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -28,6 +31,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from safetensors.torch import load_file, save_file
+from torch import nn
 
 from policies.spatialvla.configuration import SpatialVLAConfig
 from policies.spatialvla.loading import load
@@ -107,6 +111,8 @@ class TrainSettings:
     size: ModelSize = field(default_factory=ModelSize)
     label_kernel: float = 0.0  # σ of the soft targets over nearby bins, in normalised action units; 0: one-hot
     shift: int = 0  # random image shift of up to this many pixels per sample (edge-padded crop); 0: none
+    scene_weight: float = 0.0  # weight of the auxiliary scene target (SceneTarget); 0: none
+    action_rows: float = 0.0  # length scale of the action tokens' smooth initial rows (smooth_action_rows); 0: random
 
 
 class TrainingError(ValueError):
@@ -131,8 +137,9 @@ def fit_gaussians(normalized: np.ndarray) -> dict[str, tuple[float, float]]:
     return {axis: (float(np.mean(v)), max(float(np.std(v)), 1e-3)) for axis, v in values.items()}
 
 
-def new_model(frames: Frames, size: ModelSize, seed: int) -> Model:
-    """A freshly initialised model whose tokenisation is fitted to ``frames``."""
+def new_model(frames: Frames, size: ModelSize, seed: int, action_rows: float = 0.0) -> Model:
+    """A freshly initialised model whose tokenisation is fitted to ``frames`` (its action tokens' rows smooth in
+    action space if ``action_rows`` > 0)."""
     statistics = action_statistics(frames.actions)
     normalized = ActionStatistics.from_dict(statistics).normalize(frames.actions.astype(np.float64))
     processor_config, image_config = processor_configs(gaussian_bin_policy(fit_gaussians(normalized)), statistics,
@@ -143,8 +150,79 @@ def new_model(frames: Frames, size: ModelSize, seed: int) -> Model:
     model = build_model(SpatialVLAConfig.from_dict(config), "cpu", torch.float32)
     draw_weights(model, seed)
     processor = SpatialVLAProcessor.from_parts(tokenizer, processor_config, image_config, bos_token_id=2)
+    if action_rows:
+        smooth_action_rows(model, processor, action_rows, seed)
     assert processor.tokenizer.token_to_id(ACTION_TOKEN.format(0)) == model.config.action_token_begin_idx
     return Model(model, processor, config, processor_config, image_config)
+
+
+def decoded_values(processor: SpatialVLAProcessor) -> list[tuple[range, torch.Tensor]]:
+    """Per factor with a grid (translation, rotation): its ids and each id's decoded normalised (xyz or rpy) value."""
+    tokenizer = processor.action_tokenizer
+    blocks = []
+    for factor, columns in ((0, slice(0, 3)), (1, slice(3, 6))):
+        block = tokenizer.slices[factor]
+        ids = np.array([[tokenizer.slices[f].start] * (block.stop - block.start) for f in range(TOKENS_PER_STEP)]).T
+        ids[:, factor] = np.arange(block.start, block.stop)
+        blocks.append((range(block.start, block.stop),
+                       torch.from_numpy(tokenizer.decode(ids.reshape(-1))[:, columns]).float()))
+    return blocks
+
+
+def smooth_action_rows(model: SpatialVLAModel, processor: SpatialVLAProcessor, length: float, seed: int) -> None:
+    """Sets the translation and rotation tokens' lm_head and embedding rows to random Fourier features of their
+    decoded values (length scale ``length`` in normalised units; each row keeps its block's mean norm): the rows of
+    nearby bins then start alike, so a gradient on one bin moves its neighbours' logits too, where randomly drawn
+    rows make each of the 4096 bins learn alone from the few frames labelled with it."""
+    generator = torch.Generator().manual_seed(seed + 1)
+    width = model.config.text.hidden_size
+    weights = (model.language_model.lm_head.weight, model.language_model.model.embed_tokens.weight)
+    with torch.no_grad():
+        for ids, values in decoded_values(processor):
+            rows = slice(ids.start, ids.stop)
+            for weight in weights:
+                frequencies = torch.randn(values.shape[1], width, generator=generator) / length
+                phases = 2 * math.pi * torch.rand(width, generator=generator)
+                features = torch.cos(values @ frequencies + phases)
+                norm = weight[rows].norm(dim=1).mean()
+                weight[rows] = features / features.norm(dim=1, keepdim=True) * norm
+
+
+class SceneTarget(nn.Module):
+    """An auxiliary target from the demonstrations' privileged state (``Frames.scene``): from the hidden state that
+    predicts the first action token, a linear head regresses the end effector's position and the source's and the
+    target's offsets from it (base frame, standardised over the data). On the frames where the expert descends,
+    waits or lifts, the action label says nothing about where the objects lie; this target does, on every frame, so
+    the model learns to read the gripper–object geometry from the image sooner. Training only: not exported."""
+
+    def __init__(self, scene: np.ndarray, width: int):
+        super().__init__()
+        values = scene_vectors(scene)
+        self.register_buffer("mean", torch.from_numpy(values.mean(0)), persistent=False)
+        self.register_buffer("std", torch.from_numpy(values.std(0) + 1e-6), persistent=False)
+        self.targets = (torch.from_numpy(values) - self.mean) / self.std
+        self.head = nn.Linear(width, values.shape[1])
+
+    def loss(self, hidden: torch.Tensor, index: np.ndarray) -> torch.Tensor:
+        return F.smooth_l1_loss(self.head(hidden), self.targets[torch.from_numpy(index)])
+
+
+def scene_vectors(scene: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) [end effector, source, target] xyz → (N, 9) [end effector, source − it, target − it] float32."""
+    effector = scene[:, 0]
+    return np.concatenate([effector, scene[:, 1] - effector, scene[:, 2] - effector], 1).astype(np.float32)
+
+
+@contextmanager
+def final_hidden_states(model: SpatialVLAModel) -> Iterator[dict]:
+    """Captures Gemma2's final-norm output (what the lm_head reads) of the forward passes inside the block."""
+    captured: dict = {}
+    handle = model.language_model.model.norm.register_forward_hook(
+        lambda module, args, output: captured.update(hidden=output))
+    try:
+        yield captured
+    finally:
+        handle.remove()
 
 
 def initial_model(folder: Path) -> Model:
@@ -197,15 +275,8 @@ class SoftTargets:
     about which wrong bins are nearly right, so direction is learnt from very few frames per bin."""
 
     def __init__(self, processor: SpatialVLAProcessor, sigma: float, vocabulary: int):
-        tokenizer = processor.action_tokenizer
         self.sigma, self.vocabulary = sigma, vocabulary
-        self.blocks = []
-        for factor, columns in ((0, slice(0, 3)), (1, slice(3, 6))):
-            block = tokenizer.slices[factor]
-            ids = np.zeros((block.stop - block.start, 3), dtype=np.int64)
-            ids[:, factor] = np.arange(block.start, block.stop)
-            values = torch.from_numpy(tokenizer.decode(ids.reshape(-1))[:, columns]).float()
-            self.blocks.append((block, values))
+        self.blocks = decoded_values(processor)
 
     def __call__(self, labels: torch.Tensor) -> torch.Tensor:
         """(B, A) label ids → (B, A, V) target distributions (the gripper's stay one-hot)."""
@@ -235,12 +306,14 @@ def loss_and_accuracy(model: SpatialVLAModel, processor: SpatialVLAProcessor, im
     return loss, accuracy
 
 
-def save_state(folder: Path, model: SpatialVLAModel, optimizer: torch.optim.Optimizer, settings: TrainSettings,
+def save_state(folder: Path, modules: nn.ModuleDict, optimizer: torch.optim.Optimizer, settings: TrainSettings,
                step: int) -> None:
-    """Weights, AdamW moments and the step, each file atomically, state.json last (it names the step)."""
+    """Each module's weights (``<name>.safetensors``: the model's, the scene head's if any), AdamW moments and the
+    step, each file atomically, state.json last (it names the step)."""
     folder.mkdir(parents=True, exist_ok=True)
-    weights = {name: tensor.detach().contiguous() for name, tensor in model.state_dict().items()}
-    write_atomically(folder / "model.safetensors", lambda temp: save_file(weights, str(temp)))
+    for name, module in modules.items():
+        weights = {key: tensor.detach().contiguous() for key, tensor in module.state_dict().items()}
+        write_atomically(folder / f"{name}.safetensors", lambda temp, weights=weights: save_file(weights, str(temp)))
     optimizer_state = optimizer.state_dict()
     moments = {f"{index}.{key}": value for index, state in optimizer_state["state"].items()
                for key, value in state.items()}
@@ -255,7 +328,7 @@ def settings_record(settings: TrainSettings) -> dict:
     return record
 
 
-def restore_state(folder: Path, model: SpatialVLAModel, optimizer: torch.optim.Optimizer,
+def restore_state(folder: Path, modules: nn.ModuleDict, optimizer: torch.optim.Optimizer,
                   settings: TrainSettings) -> int:
     """The step to continue from (0 without a saved state); refuses a state made with other settings."""
     path = folder / "state.json"
@@ -268,7 +341,8 @@ def restore_state(folder: Path, model: SpatialVLAModel, optimizer: torch.optim.O
         changed = sorted(k for k, v in settings_record(settings).items() if recorded.get(k) != v and k != "steps")
         raise TrainingError(f"{folder.parent} holds a training run with other settings ({', '.join(changed)} "
                             f"differ); use another --out or the same settings")
-    model.load_state_dict(load_file(str(folder / "model.safetensors")))
+    for name, module in modules.items():
+        module.load_state_dict(load_file(str(folder / f"{name}.safetensors")))
     moments = load_file(str(folder / "optimizer.safetensors"))
     per_parameter: dict[int, dict] = {}
     for name, value in moments.items():
@@ -295,7 +369,8 @@ def train(out: Path, settings: TrainSettings, on_step: Callable[[dict], None] = 
     """Trains (or resumes) into ``out``; ``on_step`` gets each logged record (step, loss, accuracy, lr, seconds)."""
     torch.manual_seed(settings.seed)
     frames = read_frames(Path(settings.data), list(settings.tasks) if settings.tasks else None)
-    trained = initial_model(Path(settings.init)) if settings.init else new_model(frames, settings.size, settings.seed)
+    trained = (initial_model(Path(settings.init)) if settings.init
+               else new_model(frames, settings.size, settings.seed, settings.action_rows))
     processor, model = trained.processor, trained.model
     if frames.images.shape[1] != processor.image_size:
         raise DatasetError(f"{settings.data} stores {frames.images.shape[1]} px images, the model takes "
@@ -310,10 +385,15 @@ def train(out: Path, settings: TrainSettings, on_step: Callable[[dict], None] = 
     prompts = {text: processor.prompt_ids(text) for text in set(frames.instructions)}
     soft_targets = (SoftTargets(processor, settings.label_kernel, model.config.text.vocab_size)
                     if settings.label_kernel else None)
-    model.train().requires_grad_(True)
-    optimizer = torch.optim.AdamW(model.parameters(), lr=settings.learning_rate, weight_decay=settings.weight_decay)
+    # the scene head trains and resumes with the model (one state), but only the model is exported
+    trainable = nn.ModuleDict({"model": model})
+    if settings.scene_weight:
+        trainable["scene"] = SceneTarget(frames.scene, model.config.text.hidden_size)
+    trainable.train().requires_grad_(True)
+    optimizer = torch.optim.AdamW(trainable.parameters(), lr=settings.learning_rate,
+                                  weight_decay=settings.weight_decay)
     out.mkdir(parents=True, exist_ok=True)
-    step = restore_state(out / STATE, model, optimizer, settings)
+    step = restore_state(out / STATE, trainable, optimizer, settings)
     started = time.perf_counter()
     with open(out / LOG, "a") as log:
         while step < settings.steps:
@@ -321,22 +401,29 @@ def train(out: Path, settings: TrainSettings, on_step: Callable[[dict], None] = 
             for group in optimizer.param_groups:
                 group["lr"] = learning_rate(settings, step)
             images = shifted(frames.images[index], settings.shift, np.random.default_rng((settings.seed, step, 1)))
-            loss, accuracy = loss_and_accuracy(model, processor, images,
-                                               [prompts[text] for text in frames.instructions[index]], labels[index],
-                                               weights[index], soft_targets)
+            with final_hidden_states(model) as captured:
+                loss, accuracy = loss_and_accuracy(model, processor, images,
+                                                   [prompts[text] for text in frames.instructions[index]],
+                                                   labels[index], weights[index], soft_targets)
+            total = loss
+            if settings.scene_weight:  # the position that predicts the first action token
+                scene_loss = trainable["scene"].loss(captured["hidden"][:, -labels.shape[1]], index)
+                total = loss + settings.scene_weight * scene_loss
             optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            torch.nn.utils.clip_grad_norm_(model.parameters(), 1.0)
+            total.backward()
+            torch.nn.utils.clip_grad_norm_(trainable.parameters(), 1.0)
             optimizer.step()
             step += 1
             if step % log_every == 0 or step == settings.steps:
                 record = {"step": step, "loss": round(loss.item(), 5), "token_accuracy": round(accuracy, 4),
                           "lr": optimizer.param_groups[0]["lr"], "seconds": round(time.perf_counter() - started, 1)}
+                if settings.scene_weight:
+                    record["scene_loss"] = round(scene_loss.item(), 5)
                 log.write(json.dumps(record) + "\n")
                 log.flush()
                 on_step(record)
             if step % save_every == 0 or step == settings.steps:
-                save_state(out / STATE, model, optimizer, settings, step)
-    model.eval().requires_grad_(False)
+                save_state(out / STATE, trainable, optimizer, settings, step)
+    trainable.eval().requires_grad_(False)
     export(out, trained)
     return trained

@@ -11,6 +11,7 @@ import pytest
 
 from envs.layouts import Layout
 from simpler_scale.reference.dataset import (
+    META_FILE,
     STATISTICS_FILE,
     DatasetError,
     read_frames,
@@ -35,6 +36,29 @@ def test_a_demonstration_is_a_successful_episode_of_consecutive_frames(demo_fold
     statistics = json.loads((demo_folder / STATISTICS_FILE).read_text())["action"]
     assert np.all(np.asarray(statistics["q01"]) <= np.asarray(statistics["q99"]))
     assert statistics["num_frames"] == len(frames) and statistics["mask"][6] is False
+
+
+def test_the_scene_column_holds_the_positions_the_expert_saw(demo_folder, bridge_envs):
+    scene = read_frames(demo_folder).scene  # (N, 3, 3): end effector, source (carrot), target (plate), base frame
+    home = bridge_envs["carrot"].reset(0, seed=0).ee_pose[:3]
+    np.testing.assert_allclose(scene[0, 0], home, atol=1e-4)  # every episode starts at the robot's home pose
+    assert np.ptp(scene[:, 0], axis=0).max() > 0.05  # the gripper travels
+    assert np.ptp(scene[:, 2], axis=0).max() < 0.01  # the plate stays
+    assert np.linalg.norm(scene[-1, 1, :2] - scene[-1, 2, :2]) < 0.08  # the carrot ends on the plate
+    grasped = np.flatnonzero(read_frames(demo_folder).actions[:, 6] == 0)[-1]  # the last frame it is held
+    assert np.linalg.norm(scene[grasped, 1] - scene[grasped, 0]) < 0.06  # ... near the gripper
+
+
+def test_a_folder_of_the_older_format_is_refused_with_a_hint(demo_folder, tmp_path):
+    old = tmp_path / "old"
+    old.mkdir()
+    meta = json.loads((demo_folder / META_FILE).read_text())
+    (old / META_FILE).write_text(json.dumps({**meta, "format": "simpler_scale demonstrations v1"}))
+    (old / STATISTICS_FILE).write_text((demo_folder / STATISTICS_FILE).read_text())
+    with pytest.raises(DatasetError, match=r"older simpler_scale .* remake it"):
+        read_frames(old)
+    with pytest.raises(DatasetError, match="older simpler_scale"):
+        check_resumable(old, SETTINGS)
 
 
 def test_the_training_layouts_are_none_of_the_evaluation_setups(demo_folder, bridge_envs):

@@ -20,8 +20,11 @@ from simpler_scale.reference.training import (
     LOG,
     MODEL_SIZES,
     STATE,
+    SceneTarget,
     SoftTargets,
     TrainSettings,
+    decoded_values,
+    final_hidden_states,
     fit_gaussians,
     loss_and_accuracy,
     new_model,
@@ -60,7 +63,7 @@ def test_no_ops_are_the_frames_that_command_nothing_new():
     move, still = [0.02, 0, -0.01, 0, 0, 0], [0.0004, 0, 0, 0, 0, 0]  # under a millimetre counts as still
     actions = np.array([[*move, 1], [*still, 1], [*still, 0], [*still, 0], [*still, 0], [*move, 0]], np.float32)
     frames = Frames(np.array(["carrot"] * 4 + ["spoon"] * 2), np.array([0, 0, 0, 0, 0, 0]), np.arange(6),
-                    np.array([""] * 6), np.zeros((6, 1, 1, 3), np.uint8), actions)
+                    np.array([""] * 6), np.zeros((6, 1, 1, 3), np.uint8), actions, np.zeros((6, 3, 3), np.float32))
     # a wait; the gripper's close command is not one; a wait while it closes; the first frame of a demo never is
     assert frames.no_ops().tolist() == [False, True, False, True, False, False]
 
@@ -105,6 +108,60 @@ def test_soft_targets_put_most_mass_on_the_label_and_spread_the_rest_over_nearby
     torch.testing.assert_close(sharp, torch.nn.functional.one_hot(labels, vocabulary).float())
 
 
+def test_smooth_action_rows_start_nearby_bins_alike_and_leave_the_rest(demo_folder):
+    frames = read_frames(demo_folder)
+    size = TrainSettings(str(demo_folder), None, 1).size
+    plain, smooth = new_model(frames, size, seed=0).model, new_model(frames, size, seed=0, action_rows=0.3).model
+    for ids, values in decoded_values(new_model(frames, size, seed=0).processor):
+        rows = slice(ids.start, ids.stop)
+        distance = torch.cdist(values, values)
+        near, far = (distance > 0) & (distance < 0.1), distance > 1.0
+        for name in ("language_model.lm_head.weight", "language_model.model.embed_tokens.weight"):
+            random_rows, smooth_rows = plain.get_parameter(name)[rows], smooth.get_parameter(name)[rows]
+            cosine = torch.nn.functional.normalize(smooth_rows, dim=1) @ torch.nn.functional.normalize(
+                smooth_rows, dim=1).T
+            assert cosine[near].mean() > 0.9 and cosine[far].abs().mean() < 0.2  # alike near, unrelated far
+            torch.testing.assert_close(smooth_rows.norm(dim=1).mean(), random_rows.norm(dim=1).mean())
+            random_cosine = torch.nn.functional.normalize(random_rows, dim=1) @ torch.nn.functional.normalize(
+                random_rows, dim=1).T
+            assert random_cosine[near].abs().mean() < 0.2  # what they replace: unrelated rows
+    untouched = torch.ones(plain.config.text.vocab_size, dtype=torch.bool)
+    for ids, _ in decoded_values(new_model(frames, size, seed=0).processor):
+        untouched[ids.start:ids.stop] = False
+    for name, parameter in plain.named_parameters():
+        other = smooth.get_parameter(name)
+        if name.endswith(("lm_head.weight", "embed_tokens.weight")):
+            assert torch.equal(parameter[untouched], other[untouched]), name
+        else:
+            assert torch.equal(parameter, other), name
+
+
+def test_the_scene_target_is_learnt_alongside_and_not_exported(demo_folder, tmp_path):
+    plain, aided = tmp_path / "plain", tmp_path / "aided"
+    train(plain, settings(demo_folder, 2), save_every=100)
+    aided_settings = replace(settings(demo_folder, 30), scene_weight=1.0)
+    train(aided, aided_settings, save_every=100)
+    assert "scene_loss" in json.loads((aided / LOG).read_text().splitlines()[-1])
+    assert load_file(str(aided / "model.safetensors")).keys() == load_file(str(plain / "model.safetensors")).keys()
+    frames = read_frames(demo_folder)
+
+    def scene_loss(model, processor, head_weights=None):  # over every frame, at the first action token's state
+        torch.manual_seed(0)
+        head = SceneTarget(frames.scene, model.config.text.hidden_size)
+        if head_weights is not None:
+            head.load_state_dict(head_weights)
+        with torch.no_grad(), final_hidden_states(model) as captured:
+            loss_and_accuracy(model, processor, frames.images, [processor.prompt_ids(t) for t in frames.instructions],
+                              token_labels(frames, processor))
+            return float(head.loss(captured["hidden"][:, -12], np.arange(len(frames))))
+
+    initial = new_model(frames, aided_settings.size, seed=0)
+    trained = load(aided)
+    before = scene_loss(initial.model, initial.processor)
+    after = scene_loss(trained.model, trained.processor, load_file(str(aided / STATE / "scene.safetensors")))
+    assert after < 0.9 * before  # learnt (0.51 → 0.43 in 30 steps here); the head stays in the training state only
+
+
 def test_a_shift_moves_each_image_by_at_most_the_given_pixels():
     images = np.random.default_rng(0).integers(0, 255, (6, 16, 16, 3), dtype=np.uint8)
     assert shifted(images, 0, np.random.default_rng(1)) is images
@@ -118,7 +175,8 @@ def test_a_shift_moves_each_image_by_at_most_the_given_pixels():
 
 def test_an_interrupted_run_resumes_to_the_same_weights(demo_folder, tmp_path):
     straight, resumed = tmp_path / "straight", tmp_path / "resumed"
-    six = replace(settings(demo_folder, 6), label_kernel=0.1, shift=2)  # soft targets and shifts resume as well
+    # soft targets, shifts, smooth rows and the scene target resume as well
+    six = replace(settings(demo_folder, 6), label_kernel=0.1, shift=2, action_rows=0.3, scene_weight=1.0)
     train(straight, six, save_every=100)
 
     def interrupt(record):
@@ -144,7 +202,8 @@ def test_the_command_trains_the_named_size_and_refuses_bad_settings(demo_folder,
     vision = json.loads((tmp_path / "base" / "config.json").read_text())["vision_config"]
     base = MODEL_SIZES["base"]
     assert (vision["hidden_size"], vision["num_hidden_layers"]) == (base.vision_width, base.vision_layers)
-    for flag, value in (("--size", "huge"), ("--no-op-weight", "0"), ("--label-kernel", "-1"), ("--shift", "-1")):
+    for flag, value in (("--size", "huge"), ("--no-op-weight", "0"), ("--label-kernel", "-1"), ("--shift", "-1"),
+                        ("--scene-weight", "-1"), ("--action-rows", "-0.1")):
         result = subprocess.run([*command, "--out", str(tmp_path / "refused"), flag, value],
                                 capture_output=True, text=True, timeout=120)
         assert result.returncode == 2 and flag in result.stderr and not (tmp_path / "refused").exists()
