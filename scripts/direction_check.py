@@ -31,7 +31,8 @@ def first_steps(policy, frames) -> np.ndarray:
             placeholder = torch.full((len(index), processor.num_action_tokens), translation.start)
             logits = model.teacher_forced_logits(prompts, features, placeholder)[:, 0]  # given the prompt alone
             ids = logits[:, translation.start:translation.stop].argmax(-1).numpy() + translation.start
-            decoded = np.stack([tokenizer.decode(np.array([i, rotation.start, gripper.start]))[0] for i in ids])
+            decoded = tokenizer.decode(np.stack([ids, np.full_like(ids, rotation.start),
+                                                 np.full_like(ids, gripper.start)], 1).reshape(-1))
             steps.append(processor.statistics.unnormalize(decoded)[:, :3])
     return np.concatenate(steps)
 

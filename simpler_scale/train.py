@@ -54,14 +54,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's)")
     parser.add_argument("--no-progress", action="store_true", help="log lines only, no progress bar")
     args = parser.parse_args(argv)
-    for name, minimum in (("steps", 1), ("batch_size", 1), ("seed", 0), ("shift", 0)):
+    for name, minimum in (("steps", 1), ("batch_size", 1), ("seed", 0), ("shift", 0), ("label_kernel", 0),
+                          ("scene_weight", 0), ("action_rows", 0)):
         if getattr(args, name) < minimum:
             parser.error(f"--{name.replace('_', '-')} must be >= {minimum}, got {getattr(args, name)}")
     if not args.lr > 0:
         parser.error(f"--lr must be > 0, got {args.lr}")
-    for name in ("label_kernel", "scene_weight", "action_rows"):
-        if getattr(args, name) < 0:
-            parser.error(f"--{name.replace('_', '-')} must be >= 0, got {getattr(args, name)}")
     if not 0 < args.no_op_weight <= 1:
         parser.error(f"--no-op-weight must be in (0, 1], got {args.no_op_weight}")
     if args.threads:

@@ -109,14 +109,19 @@ def decode_image(png: bytes) -> np.ndarray:
 
 
 def read_meta(folder: Path) -> dict:
+    """meta.json of a folder in this format (reading and resuming both go through here)."""
     path = Path(folder) / META_FILE
     try:
-        return json.loads(path.read_text())
+        meta = json.loads(path.read_text())
     except FileNotFoundError:
         raise DatasetError(f"{folder} is not a demonstration folder (no {META_FILE}); make one with "
                            f"python -m simpler_scale.demos --out {folder}") from None
     except (OSError, json.JSONDecodeError) as error:
         raise DatasetError(f"{path} is unreadable ({error})") from None
+    if meta.get("format") != FORMAT:
+        raise DatasetError(f"{folder} was made by an older simpler_scale ({meta.get('format')!r}); remake it with "
+                           f"python -m simpler_scale.demos into another --out")
+    return meta
 
 
 def write_json(path: Path, value: dict) -> None:
@@ -130,9 +135,6 @@ def read_frames(folder: Path, tasks: list[str] | None = None) -> Frames:
     if not (folder / STATISTICS_FILE).exists():
         raise DatasetError(f"{folder} is unfinished (no {STATISTICS_FILE}); rerun the same "
                            f"python -m simpler_scale.demos command to complete it")
-    if meta.get("format") != FORMAT:
-        raise DatasetError(f"{folder} was made by an older simpler_scale ({meta.get('format')!r}); remake it with "
-                           f"python -m simpler_scale.demos")
     unknown = sorted(set(tasks or ()) - set(meta["tasks"]))
     if unknown:
         raise DatasetError(f"{folder} has no demonstrations of {', '.join(unknown)} (it has {', '.join(meta['tasks'])})")

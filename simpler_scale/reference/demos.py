@@ -143,10 +143,7 @@ def check_resumable(folder: Path, settings: DemoSettings) -> None:
     """A folder started by another command refuses to be mixed with this one's data."""
     if not (Path(folder) / META_FILE).exists():
         return
-    meta = read_meta(folder)
-    if meta.get("format") != FORMAT:
-        raise DatasetError(f"{folder} was made by an older simpler_scale ({meta.get('format')!r}); use another --out")
-    recorded = meta["settings"]
+    recorded = read_meta(folder)["settings"]
     recorded["tasks"] = tuple(recorded["tasks"])
     if recorded != asdict(settings):
         changed = sorted(key for key in recorded if recorded[key] != asdict(settings).get(key))

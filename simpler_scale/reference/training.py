@@ -198,9 +198,7 @@ class SceneTarget(nn.Module):
     def __init__(self, scene: np.ndarray, width: int):
         super().__init__()
         values = scene_vectors(scene)
-        self.register_buffer("mean", torch.from_numpy(values.mean(0)), persistent=False)
-        self.register_buffer("std", torch.from_numpy(values.std(0) + 1e-6), persistent=False)
-        self.targets = (torch.from_numpy(values) - self.mean) / self.std
+        self.targets = torch.from_numpy((values - values.mean(0)) / (values.std(0) + 1e-6))
         self.head = nn.Linear(width, values.shape[1])
 
     def loss(self, hidden: torch.Tensor, index: np.ndarray) -> torch.Tensor:
