@@ -15,13 +15,13 @@ import torch
 
 from policies.spatialvla.loading import load
 from simpler_scale.reference.dataset import read_frames
+from simpler_scale.reference.training import decoded_values
 
 
 def first_steps(policy, frames) -> np.ndarray:
     """(N, 3) un-normalised translation of each frame's greedy first action token."""
     model, processor = policy.model, policy.processor
-    tokenizer = processor.action_tokenizer
-    translation, rotation, gripper = tokenizer.slices
+    translation, values = decoded_values(processor)[0]  # each translation id's normalised xyz
     steps = []
     with torch.no_grad():
         for start in range(0, len(frames), 64):
@@ -30,10 +30,8 @@ def first_steps(policy, frames) -> np.ndarray:
             prompts = [processor.prompt_ids(text) for text in frames.instructions[index]]
             placeholder = torch.full((len(index), processor.num_action_tokens), translation.start)
             logits = model.teacher_forced_logits(prompts, features, placeholder)[:, 0]  # given the prompt alone
-            ids = logits[:, translation.start:translation.stop].argmax(-1).numpy() + translation.start
-            decoded = tokenizer.decode(np.stack([ids, np.full_like(ids, rotation.start),
-                                                 np.full_like(ids, gripper.start)], 1).reshape(-1))
-            steps.append(processor.statistics.unnormalize(decoded)[:, :3])
+            normalized = values[logits[:, translation.start:translation.stop].argmax(-1)].double().numpy()
+            steps.append(processor.statistics.unnormalize(np.pad(normalized, ((0, 0), (0, 4))))[:, :3])
     return np.concatenate(steps)
 
 

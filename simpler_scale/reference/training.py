@@ -162,7 +162,7 @@ def decoded_values(processor: SpatialVLAProcessor) -> list[tuple[range, torch.Te
     blocks = []
     for factor, columns in ((0, slice(0, 3)), (1, slice(3, 6))):
         block = tokenizer.slices[factor]
-        ids = np.array([[tokenizer.slices[f].start] * (block.stop - block.start) for f in range(TOKENS_PER_STEP)]).T
+        ids = np.tile([tokenizer.slices[f].start for f in range(TOKENS_PER_STEP)], (block.stop - block.start, 1))
         ids[:, factor] = np.arange(block.start, block.stop)
         blocks.append((range(block.start, block.stop),
                        torch.from_numpy(tokenizer.decode(ids.reshape(-1))[:, columns]).float()))

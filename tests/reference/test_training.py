@@ -111,8 +111,10 @@ def test_soft_targets_put_most_mass_on_the_label_and_spread_the_rest_over_nearby
 def test_smooth_action_rows_start_nearby_bins_alike_and_leave_the_rest(demo_folder):
     frames = read_frames(demo_folder)
     size = TrainSettings(str(demo_folder), None, 1).size
-    plain, smooth = new_model(frames, size, seed=0).model, new_model(frames, size, seed=0, action_rows=0.3).model
-    for ids, values in decoded_values(new_model(frames, size, seed=0).processor):
+    initial = new_model(frames, size, seed=0)
+    plain, smooth = initial.model, new_model(frames, size, seed=0, action_rows=0.3).model
+    blocks = decoded_values(initial.processor)
+    for ids, values in blocks:
         rows = slice(ids.start, ids.stop)
         distance = torch.cdist(values, values)
         near, far = (distance > 0) & (distance < 0.1), distance > 1.0
@@ -126,7 +128,7 @@ def test_smooth_action_rows_start_nearby_bins_alike_and_leave_the_rest(demo_fold
                 random_rows, dim=1).T
             assert random_cosine[near].abs().mean() < 0.2  # what they replace: unrelated rows
     untouched = torch.ones(plain.config.text.vocab_size, dtype=torch.bool)
-    for ids, _ in decoded_values(new_model(frames, size, seed=0).processor):
+    for ids, _ in blocks:
         untouched[ids.start:ids.stop] = False
     for name, parameter in plain.named_parameters():
         other = smooth.get_parameter(name)
