@@ -18,11 +18,7 @@ from simpler_scale.evaluation.executors import ExecutorError
 from simpler_scale.evaluation.executors.queue import Progress, RunJob, plan_work
 from simpler_scale.evaluation.plan import EpisodeSpec
 from tests.evaluation.commands import SHORT_EPISODE, WAIT_SECONDS, start, wait_for
-from tests.evaluation.test_worker import episode_config
-
-# Not outcomes: timings, and the label of how the asset folder was found (a process that set MS_ASSET_DIR itself
-# reads it back as "MS_ASSET_DIR"; Ray workers started after that inherit it) — the folder is the same.
-TIMING_COLUMNS = ("sim_seconds", "policy_seconds", "record_seconds", "finished_at", "asset_source")
+from tests.evaluation.test_worker import assert_same_rows, episode_config
 
 
 def test_local_executor_and_the_cli_import_nothing_of_ray():
@@ -49,11 +45,6 @@ def make_job(tmp_path, name: str, policy: str, method: str, episodes: range, che
                   [EpisodeSpec("carrot", i, 0) for i in episodes])
 
 
-def comparable(rows: list[dict]) -> list[dict]:
-    return sorted(({k: v for k, v in row.items() if k not in TIMING_COLUMNS} for row in rows),
-                  key=lambda row: (row["task"], row["episode_id"], row["seed"]))
-
-
 @pytest.mark.sim
 @pytest.mark.slow
 def test_a_local_run_resumed_by_the_cli_on_ray_gives_the_rows_of_one_at_a_time(tmp_path, ray_cluster):
@@ -76,7 +67,7 @@ def test_a_local_run_resumed_by_the_cli_on_ray_gives_the_rows_of_one_at_a_time(t
     rows = [json.loads(line) for line in (out / "episodes.jsonl").read_text().splitlines()]
     assert sorted(r["episode_id"] for r in rows) == [0, 1, 2]
     assert len({r["config_hash"] for r in rows}) == 1, "executor and workers are not part of the config hash"
-    assert comparable([row for row in rows if row["episode_id"] < 2]) == comparable(local)
+    assert_same_rows(local, sorted((row for row in rows if row["episode_id"] < 2), key=lambda row: row["episode_id"]))
     assert all(row["u_mean"] is not None and row["gamma_mean"] != 1.0 for row in rows)  # SCALE sampled on Ray
     steps = read_steps(out)  # the driver wrote every episode's steps, Ray's and the local one's
     assert sorted(steps.groupby("episode_id").size().items()) == [(e, SHORT_EPISODE) for e in range(3)]

@@ -53,18 +53,31 @@ def test_worker_returns_rows_and_one_step_record_per_env_step(tmp_path):
     assert np.isfinite(np.stack([s.action for s in result.steps])).all()
 
 
-ROW_KEYS = ("success", "steps", "first_success_step", "any_grasped", "any_consecutive_grasp", "model_calls",
-            "decode_failures")
+# Not outcomes: timings, and the label of how the asset folder was found (a process that set MS_ASSET_DIR itself
+# reads it back as "MS_ASSET_DIR"; Ray workers started after that inherit it) — the folder is the same.
+TIMING_COLUMNS = ("sim_seconds", "policy_seconds", "record_seconds", "finished_at", "asset_source")
+# Means of float32 model outputs: their GEMM rounding differs with the batch's shapes and with the torch thread count
+# (one per Ray worker, the cores in a local run), ~1e-8 here. Every other column must be equal.
+FLOAT_COLUMNS = ("u_mean", "u_max", "gamma_mean", "p_max_mean")
+
+
+def assert_same_rows(expected: list[dict], actual: list[dict]) -> None:
+    """Rows of the same episodes, in the same order: equal but for timings and the float statistics' rounding."""
+    def exact(row: dict) -> dict:
+        return {k: v for k, v in row.items() if k not in TIMING_COLUMNS + FLOAT_COLUMNS}
+
+    for want, got in zip(expected, actual, strict=True):
+        assert exact(got) == exact(want)
+        for key in FLOAT_COLUMNS:
+            assert (got[key] is None) == (want[key] is None), (exact(want), key)
+            if want[key] is not None:
+                assert got[key] == pytest.approx(want[key], abs=1e-4), (exact(want), key)
 
 
 def assert_rows_equal(sequential, batched):
+    assert [alone.spec for alone in sequential] == [together.spec for together in batched]
+    assert_same_rows([alone.row for alone in sequential], [together.row for together in batched])
     for alone, together in zip(sequential, batched, strict=True):
-        assert alone.spec == together.spec
-        assert {k: alone.row[k] for k in ROW_KEYS} == {k: together.row[k] for k in ROW_KEYS}, alone.spec
-        for key in ("u_mean", "gamma_mean"):
-            assert (alone.row[key] is None) == (together.row[key] is None)
-            if alone.row[key] is not None:
-                assert together.row[key] == pytest.approx(alone.row[key], abs=1e-4), (alone.spec, key)
         assert [s.trace is None for s in alone.steps] == [s.trace is None for s in together.steps]
 
 
