@@ -19,7 +19,7 @@ from policies.spatialvla.processing import DEFAULT_UNNORM_KEY, SpatialVLAProcess
 from policies.spatialvla.tiny import build_tiny_policy
 
 REFERENCE_FOLDER = Path(__file__).resolve().parent / "reference"
-REFERENCE_CHECKPOINTS = ("reference", "reference-zero-shot", "reference-fine-tuned")
+REFERENCE_CHECKPOINTS = ("reference", "reference-zero-shot", "reference-fine-tuned", "reference-carrot")
 """The reference VLA's shipped checkpoints (trained here by behaviour cloning: policies/spatialvla/reference/)."""
 
 

@@ -1,5 +1,6 @@
 """The shipped reference checkpoints: they load by name with their recipe, and ``reference`` still plays the README's
-job exactly as it did when its results were measured (a regression guard on the port and the checkpoint)."""
+job exactly as it did when its results were measured, and ``reference-carrot`` still solves the episode it solved (regression
+guards on the port and the checkpoints)."""
 
 from __future__ import annotations
 
@@ -13,6 +14,9 @@ from policies.spatialvla.loading import REFERENCE_CHECKPOINTS, REFERENCE_FOLDER,
 MEASURED = [(0, False, 3.5144652966823835), (1, False, 3.6097405448348994)]
 """(episode_id, success, u_mean) of ``reference`` + SCALE on carrot episodes 0 and 1 in the README's measured run
 (B = 2; a row never depends on the batch size)."""
+
+SOLVED_CARROT_EPISODE = 10
+"""The carrot episode ``reference-carrot`` solved with greedy decoding in the README's measured run (1 of 24)."""
 
 
 @pytest.mark.parametrize("name", REFERENCE_CHECKPOINTS)
@@ -31,3 +35,15 @@ def test_reference_plays_the_readme_job_as_measured(demo_run):
     played = [(row.episode_id, row.success, row.u_mean) for row in frame.itertuples()]
     assert [(e, s) for e, s, _ in played] == [(e, s) for e, s, _ in MEASURED]
     assert [u for _, _, u in played] == pytest.approx([u for _, _, u in MEASURED], rel=1e-5)
+
+
+@pytest.mark.sim
+def test_reference_carrot_solves_a_fixed_episode_greedily(tmp_path):
+    from simpler_scale.run import main
+
+    episodes = f"{SOLVED_CARROT_EPISODE}:{SOLVED_CARROT_EPISODE + 1}"
+    code = main(["--policy", "spatialvla", "--checkpoint", "reference-carrot", "--method", "greedy", "--tasks", "carrot",
+                 "--episodes", episodes, "--out", str(tmp_path / "run"), "--no-progress"])
+    assert code == 0
+    row = pd.read_parquet(tmp_path / "run" / "episodes.parquet").iloc[0]
+    assert (row.episode_id, row.success) == (SOLVED_CARROT_EPISODE, True)
