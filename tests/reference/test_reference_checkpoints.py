@@ -1,6 +1,6 @@
 """The shipped reference checkpoints: they load by name with their recipe, and ``reference`` still plays the README's
-job exactly as it did when its results were measured, and ``reference-carrot`` still solves the episode it solved (regression
-guards on the port and the checkpoints)."""
+job exactly as it did when its results were measured, and ``reference-carrot`` still solves the episode it solved
+(regression guards on the port and the checkpoints)."""
 
 from __future__ import annotations
 
@@ -42,8 +42,8 @@ def test_reference_carrot_solves_a_fixed_episode_greedily(tmp_path):
     from simpler_scale.run import main
 
     episodes = f"{SOLVED_CARROT_EPISODE}:{SOLVED_CARROT_EPISODE + 1}"
-    code = main(["--policy", "spatialvla", "--checkpoint", "reference-carrot", "--method", "greedy", "--tasks", "carrot",
-                 "--episodes", episodes, "--out", str(tmp_path / "run"), "--no-progress"])
+    code = main(["--policy", "spatialvla", "--checkpoint", "reference-carrot", "--method", "greedy",
+                 "--tasks", "carrot", "--episodes", episodes, "--out", str(tmp_path / "run"), "--no-progress"])
     assert code == 0
     row = pd.read_parquet(tmp_path / "run" / "episodes.parquet").iloc[0]
     assert (row.episode_id, row.success) == (SOLVED_CARROT_EPISODE, True)
