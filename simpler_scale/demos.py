@@ -1,10 +1,12 @@
 """Expert demonstrations for the reference VLA: ``python -m simpler_scale.demos --out DIR [--tasks all]
-[--episodes 80] [--noise 0.4] [--noise-share 0.3] [--image-size 112] [--seed 0] [--workers 2]``.
+[--episodes 80] [--noise 0.4] [--noise-share 0.3] [--image-size 112] [--seed 0] [--workers 2] [--driver CKPT
+[--driver-steps 20]]``.
 
 The scripted expert on held-out layouts with translation noise, its corrective labels recorded
-(``simpler_scale.reference.demos``); Parquet shards + statistics in DIR (``simpler_scale.reference.dataset``). Rerun
-the same command to resume: finished shards are kept. Exit code 2 with one line for bad settings or a folder made
-with other settings; 130 on Ctrl-C (the shards written so far stay).
+(``simpler_scale.reference.demos``; with ``--driver`` a checkpoint acts first and the expert labels where it leads);
+Parquet shards + statistics in DIR (``simpler_scale.reference.dataset``). Rerun the same command to resume: finished
+shards are kept. Exit code 2 with one line for bad settings or a folder made with other settings; 130 on Ctrl-C (the
+shards written so far stay).
 """
 
 from __future__ import annotations
@@ -16,10 +18,24 @@ from pathlib import Path
 from tqdm import tqdm
 
 from envs.tasks import parse_tasks
+from policies.checkpoints import CheckpointError
 from simpler_scale.evaluation.exits import EXIT_DONE, EXIT_INTERRUPTED, EXIT_USAGE, error_line
 from simpler_scale.reference.dataset import DatasetError
-from simpler_scale.reference.demos import DemoSettings, check_resumable, generate, pending
+from simpler_scale.reference.demos import DemoSettings, check_resumable, driver_policy, generate, pending
 from simpler_scale.results.folder import FolderError, prepare_folder
+
+
+def checked_driver(checkpoint: str | None, image_size: int) -> str | None:
+    """The driver as the workers will load it (a folder resolved, so the settings name one checkpoint), after a
+    load here: a bad checkpoint ends the command before any env starts."""
+    if checkpoint is None:
+        return None
+    resolved = str(Path(checkpoint).resolve()) if Path(checkpoint).exists() else checkpoint
+    policy = driver_policy(resolved)
+    if policy.processor.image_size != image_size:
+        raise DatasetError(f"the driver {checkpoint} takes {policy.processor.image_size} px images, the "
+                           f"demonstrations store {image_size} px; pass --image-size {policy.processor.image_size}")
+    return resolved
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -32,9 +48,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--image-size", type=int, default=112, help="stored image side, as the policy sees it")
     parser.add_argument("--seed", type=int, default=0, help="seed of the layouts and the noise (default 0)")
     parser.add_argument("--workers", type=int, default=2, help="env processes (default 2)")
+    parser.add_argument("--driver", default=None,
+                        help="a SpatialVLA checkpoint that acts first in each demonstration, greedily, while the "
+                             "expert labels its states (DAgger-style); default: the expert throughout")
+    parser.add_argument("--driver-steps", type=int, default=20,
+                        help="the driver acts for a drawn 0 … this many steps, before the first grasp (default 20)")
     parser.add_argument("--no-progress", action="store_true", help="log lines only, no progress bar")
     args = parser.parse_args(argv)
-    for name, minimum in (("episodes", 1), ("image_size", 14), ("workers", 1), ("seed", 0)):
+    for name, minimum in (("episodes", 1), ("image_size", 14), ("workers", 1), ("seed", 0), ("driver_steps", 0)):
         if getattr(args, name) < minimum:
             parser.error(f"--{name.replace('_', '-')} must be >= {minimum}, got {getattr(args, name)}")
     if args.noise < 0 or not 0 <= args.noise_share <= 1:
@@ -45,7 +66,8 @@ def main(argv: list[str] | None = None) -> int:
         print(error_line(error), file=sys.stderr)
         return EXIT_USAGE
     try:
-        settings = DemoSettings(tasks, args.episodes, args.noise, args.noise_share, args.image_size, args.seed)
+        settings = DemoSettings(tasks, args.episodes, args.noise, args.noise_share, args.image_size, args.seed,
+                                driver=checked_driver(args.driver, args.image_size), driver_steps=args.driver_steps)
         out = prepare_folder(args.out)
         check_resumable(out, settings)
         todo = pending(out, settings)
@@ -60,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
                 bar.update()
                 if args.no_progress:
                     print(f"{task} shard {shard}: {shard_kept} demos kept, {shard_frames} frames", file=sys.stderr)
-    except (DatasetError, FolderError) as error:
+    except (DatasetError, FolderError, CheckpointError) as error:
         print(error_line(error), file=sys.stderr)
         return EXIT_USAGE
     except KeyboardInterrupt:

@@ -1,8 +1,8 @@
-"""Train the reference VLA: ``python -m simpler_scale.train --data DIR --out CKPT [--steps 3000] [--tasks all]
+"""Train the reference VLA: ``python -m simpler_scale.train --data DIR [DIR …] --out CKPT [--steps 3000] [--tasks all]
 [--init CKPT] [--size small] [--batch-size 16] [--lr 1e-3] [--no-op-weight 1] [--label-kernel 0] [--shift 0]
 [--scene-weight 0] [--action-rows 0] [--seed 0]``.
 
-Behaviour cloning of the SpatialVLA architecture on a ``simpler_scale.demos`` folder, on the CPU
+Behaviour cloning of the SpatialVLA architecture on ``simpler_scale.demos`` folders, on the CPU
 (``simpler_scale.reference.training``). CKPT becomes a checkpoint folder in the official layout (``--policy
 spatialvla --checkpoint CKPT``), with ``train_log.jsonl`` and a resumable ``train_state/``: rerun the same command
 to continue an interrupted run, or with a larger ``--steps`` to train further. Exit code 2 with one line for bad
@@ -28,7 +28,8 @@ from simpler_scale.results.folder import FolderError, prepare_folder
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m simpler_scale.train", description=__doc__.split("\n")[0])
-    parser.add_argument("--data", type=Path, required=True, help="a demonstration folder (python -m simpler_scale.demos)")
+    parser.add_argument("--data", type=Path, nargs="+", required=True,
+                        help="demonstration folders (python -m simpler_scale.demos), trained on as one set")
     parser.add_argument("--out", type=Path, required=True, help="the checkpoint folder (created, or resumed)")
     parser.add_argument("--steps", type=int, default=3000, help="optimizer steps in all (default 3000)")
     parser.add_argument("--tasks", default="all", help="the dataset's tasks to train on (default all)")
@@ -62,6 +63,9 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--lr must be > 0, got {args.lr}")
     if not 0 < args.no_op_weight <= 1:
         parser.error(f"--no-op-weight must be in (0, 1], got {args.no_op_weight}")
+    folders = [folder.resolve() for folder in args.data]
+    if len(set(folders)) < len(folders):
+        parser.error(f"--data names a folder twice: {' '.join(map(str, args.data))}")
     if args.threads:
         torch.set_num_threads(args.threads)
     try:
@@ -70,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
         print(error_line(error), file=sys.stderr)
         return EXIT_USAGE
     try:
-        settings = TrainSettings(str(args.data.resolve()), tasks, args.steps, args.batch_size, args.lr,
+        settings = TrainSettings(tuple(map(str, folders)), tasks, args.steps, args.batch_size, args.lr,
                                  seed=args.seed, init=str(args.init.resolve()) if args.init else None,
                                  no_op_weight=args.no_op_weight, size=MODEL_SIZES[args.size],
                                  label_kernel=args.label_kernel, shift=args.shift, scene_weight=args.scene_weight,

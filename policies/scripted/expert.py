@@ -92,6 +92,13 @@ class ScriptedExpert:
                 return action
         raise RuntimeError(f"the scripted expert's phases did not settle (stuck in {self.phase!r})")
 
+    def continue_grasp(self, observation) -> None:
+        """Carries on from a grasp made by another actor (a policy's turn in DAgger-style data): lift from here, as
+        after its own close (a grasp that does not lift the source is retried as usual)."""
+        scene = _Scene(observation)
+        self._lift_start = (scene.ee_target[2], scene.source_xyz[2])
+        self._enter("lift")
+
     def _enter(self, phase: str) -> None:
         self.phase, self._phase_steps = phase, 0
 

@@ -151,6 +151,19 @@ def read_frames(folder: Path, tasks: list[str] | None = None) -> Frames:
                   np.asarray(table["scene"].to_pylist(), dtype=np.float32).reshape(-1, 3, 3))
 
 
+def concatenate(parts: list[Frames]) -> Frames:
+    """Several folders' frames as one set, each folder's demonstrations numbered after the previous folder's (two
+    folders' demo 0 never run together into one demonstration)."""
+    sizes = sorted({part.images.shape[1] for part in parts})
+    if len(sizes) > 1:
+        raise DatasetError(f"the folders store images of different sizes ({', '.join(map(str, sizes))} px)")
+    offsets = np.cumsum([0] + [int(part.demos.max()) + 1 for part in parts[:-1]])
+    demos = np.concatenate([part.demos + offset for part, offset in zip(parts, offsets, strict=True)])
+    joined = {name: np.concatenate([getattr(part, name) for part in parts])
+              for name in ("tasks", "frames", "instructions", "images", "actions", "scene")}
+    return Frames(demos=demos, **joined)
+
+
 def _read_shards(folder: Path, columns: list[str] | None = None) -> pa.Table:
     paths = sorted((Path(folder) / SHARDS).glob("*.parquet"))
     schema = SCHEMA if columns is None else pa.schema([SCHEMA.field(name) for name in columns])

@@ -8,14 +8,21 @@ the arm from ever settling within the expert's reach tolerance: it then never st
 first success that held that long (its last frames teach the policy to stay), or at the task's step limit; only
 successful ones are kept. Layouts and noise are functions of (seed, task, demo index) alone, so shards can be made
 in any order, by any worker, and a resumed run makes exactly the data an uninterrupted one would.
+
+With a ``driver`` checkpoint the data is DAgger-style: the policy acts first, for a drawn number of steps while the
+expert is still reaching for the source, and the expert labels the states the policy leads to (its early closings,
+its wrong turns); then the expert takes over, as above, from wherever the policy left the arm (lifting, if the
+policy's turn ended in a grasp). The policy decodes
+greedily, so these demonstrations too are functions of (seed, task, demo index) and the checkpoint.
 """
 
 from __future__ import annotations
 
+import functools
 import multiprocessing
 import os
 from collections.abc import Iterator
-from dataclasses import asdict, dataclass
+from dataclasses import MISSING, asdict, dataclass, fields
 from pathlib import Path
 
 import cv2
@@ -56,6 +63,8 @@ class DemoSettings:
     seed: int
     shard_size: int = 10
     hold_steps: int = 6
+    driver: str | None = None  # a SpatialVLA checkpoint that acts first (DAgger-style); None: the expert throughout
+    driver_steps: int = 20  # the driver's turn: a per-demo draw of 0 … this many steps
 
     def shards(self) -> list[tuple[str, int]]:
         return [(task, shard) for task in self.tasks for shard in range(-(-self.episodes // self.shard_size))]
@@ -66,21 +75,39 @@ def resize(image: np.ndarray, size: int) -> np.ndarray:
     return cv2.resize(image, (size, size), interpolation=cv2.INTER_AREA)
 
 
-def play_demo(env, task_name: str, demo: int, settings: DemoSettings) -> list[dict] | None:
-    """One noisy expert demonstration on a held-out layout: its rows, or None if it failed."""
+REACHING = ("approach", "descend")
+"""The expert's phases in which a driver keeps control: before the first grasp, where its labels hold for any arm
+pose (later phases assume the expert's own grasp). A grasp by the driver ends its turn: the expert lifts from it,
+where its approach would open the gripper again."""
+
+
+def play_demo(env, task_name: str, demo: int, settings: DemoSettings, driver=None) -> list[dict] | None:
+    """One noisy expert demonstration on a held-out layout, after ``driver``'s turn if given: its rows, or None if
+    it failed."""
     task = get_task(task_name)
     key = (settings.seed, TASK_ORDER.index(task.name), demo)
     layout = sample_layout(task, env.setup_tables(), np.random.default_rng(key))
     noise = np.random.default_rng((*key, 1))
+    driven = 0 if driver is None else int(np.random.default_rng((*key, 2)).integers(0, settings.driver_steps + 1))
     sigma = settings.noise * ExpertConfig().max_translation
     expert = ScriptedExpert()
     observation = env.reset(demo % task.num_setups, settings.seed, layout=layout)
+    if driver is not None:
+        driver.reset()
     rows, held = [], 0
     placement = np.concatenate([layout.xyz.ravel(), layout.quat.ravel()]).tolist()
+    info = None
     for step in range(task.max_steps):
+        if driven and info is not None and info.grasping:  # the policy holds the source: the expert carries it on
+            expert.continue_grasp(observation)
+            driven = 0
         label = expert.act_batch([observation])[0]
-        executed = label.copy()
-        executed[:3] += noise.normal(0.0, sigma, 3) * (noise.random() < settings.noise_share)
+        if step < driven and expert.phase in REACHING:
+            executed = driver.act(observation)
+        else:
+            driven = 0  # once the expert has taken over it keeps control
+            executed = label.copy()
+            executed[:3] += noise.normal(0.0, sigma, 3) * (noise.random() < settings.noise_share)
         rows.append({"task": task.name, "demo": demo, "frame": step, "instruction": observation.instruction,
                      "image": encode_image(resize(observation.image, settings.image_size)),
                      "action": from_env_action(label).astype(np.float32).tolist(),
@@ -104,13 +131,22 @@ def make_shard(folder: Path, task_name: str, shard: int, settings: DemoSettings,
     """Plays one shard's demonstrations and writes it; (demos kept, frames)."""
     start = shard * settings.shard_size
     rows, kept = [], 0
+    driver = None if settings.driver is None else driver_policy(settings.driver)
     for demo in range(start, min(start + settings.shard_size, settings.episodes)):
-        demo_rows = play_demo(env, task_name, demo, settings)
+        demo_rows = play_demo(env, task_name, demo, settings, driver)
         if demo_rows is not None:
             rows += demo_rows
             kept += 1
     write_shard(shard_path(folder, task_name, shard), rows)
     return kept, len(rows)
+
+
+@functools.lru_cache(maxsize=1)
+def driver_policy(checkpoint: str):
+    """A worker's driver, loaded once (deferred: demonstrations without one never build a model)."""
+    from policies.spatialvla import load
+
+    return load(checkpoint, dtype="float32")
 
 
 _ENV = {}  # a worker's env, rebuilt when its next shard is of another task
@@ -143,7 +179,8 @@ def check_resumable(folder: Path, settings: DemoSettings) -> None:
     """A folder started by another command refuses to be mixed with this one's data."""
     if not (Path(folder) / META_FILE).exists():
         return
-    recorded = read_meta(folder)["settings"]
+    later = {field.name: field.default for field in fields(DemoSettings) if field.default is not MISSING}
+    recorded = later | read_meta(folder)["settings"]  # a setting added since the folder was made: its default
     recorded["tasks"] = tuple(recorded["tasks"])
     if recorded != asdict(settings):
         changed = sorted(key for key in recorded if recorded[key] != asdict(settings).get(key))

@@ -54,7 +54,7 @@ from policies.spatialvla.tiny import (
     tiny_config_dict,
     tiny_tokenizer,
 )
-from simpler_scale.reference.dataset import DatasetError, Frames, action_statistics, read_frames
+from simpler_scale.reference.dataset import DatasetError, Frames, action_statistics, concatenate, read_frames
 from simpler_scale.results.folder import write_atomically
 
 STATE = "train_state"
@@ -98,7 +98,7 @@ MODEL_SIZES = {
 class TrainSettings:
     """What decides the result (recorded in train_state/state.json; a resume must match)."""
 
-    data: str
+    data: tuple[str, ...]  # demonstration folders, trained on as one set
     tasks: tuple[str, ...] | None  # None: every task of the dataset
     steps: int
     batch_size: int = 16
@@ -323,6 +323,7 @@ def save_state(folder: Path, modules: nn.ModuleDict, optimizer: torch.optim.Opti
 def settings_record(settings: TrainSettings) -> dict:
     record = asdict(settings)
     record["tasks"] = None if settings.tasks is None else list(settings.tasks)
+    record["data"] = list(settings.data)
     return record
 
 
@@ -333,7 +334,9 @@ def restore_state(folder: Path, modules: nn.ModuleDict, optimizer: torch.optim.O
     if not path.exists():
         return 0
     state = json.loads(path.read_text())
-    recorded = asdict(TrainSettings(data="", tasks=None, steps=1)) | state["settings"]  # a later setting: its default
+    recorded = asdict(TrainSettings(data=(), tasks=None, steps=1)) | state["settings"]  # a later setting: its default
+    if isinstance(recorded["data"], str):  # a run started when training took one folder
+        recorded["data"] = [recorded["data"]]
     if {k: v for k, v in recorded.items() if k != "steps"} != {k: v for k, v in settings_record(settings).items()
                                                               if k != "steps"}:
         changed = sorted(k for k, v in settings_record(settings).items() if recorded.get(k) != v and k != "steps")
@@ -366,16 +369,18 @@ def train(out: Path, settings: TrainSettings, on_step: Callable[[dict], None] = 
           log_every: int = 10, save_every: int = 200) -> Model:
     """Trains (or resumes) into ``out``; ``on_step`` gets each logged record (step, loss, accuracy, lr, seconds)."""
     torch.manual_seed(settings.seed)
-    frames = read_frames(Path(settings.data), list(settings.tasks) if settings.tasks else None)
+    tasks = list(settings.tasks) if settings.tasks else None
+    frames = concatenate([read_frames(Path(folder), tasks) for folder in settings.data])
+    data = " + ".join(settings.data)
     trained = (initial_model(Path(settings.init)) if settings.init
                else new_model(frames, settings.size, settings.seed, settings.action_rows))
     processor, model = trained.processor, trained.model
     if frames.images.shape[1] != processor.image_size:
-        raise DatasetError(f"{settings.data} stores {frames.images.shape[1]} px images, the model takes "
+        raise DatasetError(f"{data} stores {frames.images.shape[1]} px images, the model takes "
                            f"{processor.image_size} px; make the demonstrations with --image-size "
                            f"{processor.image_size}")
     if len(frames) < settings.batch_size:
-        raise DatasetError(f"{settings.data} has {len(frames)} frames, fewer than one batch of {settings.batch_size}")
+        raise DatasetError(f"{data} has {len(frames)} frames, fewer than one batch of {settings.batch_size}")
     labels = token_labels(frames, processor)
     # a no-op label is one class, while moving spreads over many direction bins: at full weight "stay" becomes the
     # argmax wherever the direction is uncertain

@@ -104,3 +104,21 @@ def test_expert_solves_an_episode_within_the_step_limit(bridge_envs, name):
     assert all(np.abs(action[:3]).max() <= expert.config.max_translation + 1e-9 for _, action, _ in steps)
     with pytest.raises(RuntimeError, match=f"already ran its {TASKS[name].max_steps} steps"):
         env.step(np.r_[0, 0, 0, 0, 0, 0, 1.0])  # SIMPLER's limit is enforced by our env, not ManiSkill's
+
+
+@pytest.mark.sim
+def test_a_fresh_expert_carries_on_from_a_grasp_it_did_not_make(bridge_envs):
+    """DAgger-style data hands the arm over mid-episode: from another actor's grasp the expert lifts, carries and
+    places, rather than opening the gripper to approach again."""
+    env, grasper = bridge_envs["carrot"], ScriptedExpert()
+    observation = env.reset(SOLVED_EPISODES["carrot"], seed=0)
+    info = None
+    while info is None or not info.grasping:
+        observation, info = env.step(grasper.act(observation))
+    carrier = ScriptedExpert()
+    carrier.continue_grasp(observation)
+    first = carrier.act(observation)
+    assert carrier.phase == "lift" and first[6] == -1.0 and first[2] > 0  # still closed, going up
+    while env.steps_taken < env.task.max_steps and not info.success:
+        observation, info = env.step(carrier.act(observation))
+    assert info.success

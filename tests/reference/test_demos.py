@@ -18,7 +18,7 @@ from simpler_scale.reference.dataset import (
     read_layouts,
     shard_path,
 )
-from simpler_scale.reference.demos import DemoSettings, check_resumable, pending
+from simpler_scale.reference.demos import DemoSettings, check_resumable, driver_policy, pending, play_demo
 from tests.reference.conftest import SETTINGS
 
 pytestmark = pytest.mark.sim
@@ -98,3 +98,39 @@ def test_the_command_refuses_bad_settings_in_one_line(tmp_path, demo_folder):
     result = subprocess.run([sys.executable, "-m", "simpler_scale.demos", "--out", str(tmp_path / "d"),
                              "--tasks", "teapot"], capture_output=True, text=True, timeout=120)
     assert result.returncode == 2 and result.stderr.strip().startswith("error: unknown task 'teapot'")
+    result = subprocess.run([sys.executable, "-m", "simpler_scale.demos", "--out", str(tmp_path / "d"),
+                             "--tasks", "carrot", "--driver", "tiny"], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2 and "pass --image-size 224" in result.stderr.splitlines()[-1]
+    assert not (tmp_path / "d").exists()  # refused before any folder or env is made
+
+
+class RecordedDriver:
+    """The shipped reference checkpoint as the driver, its every action kept to compare with the rows."""
+
+    def __init__(self):
+        self.policy, self.actions = driver_policy("reference-carrot"), []
+
+    def reset(self):
+        self.policy.reset()
+        self.actions.clear()
+
+    def act(self, observation):
+        self.actions.append(self.policy.act(observation))
+        return self.actions[-1]
+
+
+def test_a_driver_acts_first_and_the_expert_labels_its_states_then_takes_over(bridge_envs, demo_folder):
+    settings = DemoSettings(**{**SETTINGS.__dict__, "seed": 1, "driver": "reference-carrot", "driver_steps": 12})
+    driver = RecordedDriver()
+    rows = play_demo(bridge_envs["carrot"], "carrot", 0, settings, driver)
+    assert rows is not None  # the expert recovered from where the policy left the arm
+    turn = len(driver.actions)
+    assert 1 <= turn <= 12 and len(rows) > turn
+    executed = np.array([row["executed"] for row in rows])
+    np.testing.assert_allclose(executed[:turn], np.array(driver.actions, np.float32))  # the policy's own actions ...
+    labels = np.array([row["action"] for row in rows[:turn]])
+    assert np.abs(executed[:turn, :3] - labels[:, :3]).max() > 0.005  # ... not the expert's, which label them
+    replay = play_demo(bridge_envs["carrot"], "carrot", 0, settings, driver)
+    assert [row["executed"] for row in replay] == [row["executed"] for row in rows]  # greedy: the same data again
+    with pytest.raises(DatasetError, match="driver"):  # a folder made without one is not extended with one
+        check_resumable(demo_folder, settings)

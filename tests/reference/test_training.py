@@ -15,7 +15,7 @@ from safetensors.torch import load_file
 from policies.spatialvla.loading import load
 from policies.spatialvla.processing import ActionStatistics
 from policies.spatialvla.tiny import gaussian_bin_policy
-from simpler_scale.reference.dataset import Frames, action_statistics, read_frames
+from simpler_scale.reference.dataset import Frames, action_statistics, concatenate, read_frames
 from simpler_scale.reference.training import (
     LOG,
     MODEL_SIZES,
@@ -37,7 +37,7 @@ pytestmark = pytest.mark.sim
 
 
 def settings(folder, steps: int) -> TrainSettings:
-    return TrainSettings(str(folder), None, steps, batch_size=8, learning_rate=3e-3, warmup=2)
+    return TrainSettings((str(folder),), None, steps, batch_size=8, learning_rate=3e-3, warmup=2)
 
 
 def test_training_lowers_the_loss_and_writes_a_checkpoint_that_plays(demo_folder, tmp_path, bridge_envs):
@@ -59,6 +59,15 @@ def test_training_lowers_the_loss_and_writes_a_checkpoint_that_plays(demo_folder
     assert action.shape == (7,) and np.all(np.isfinite(action))
 
 
+def test_folders_trained_as_one_set_keep_their_demonstrations_apart(demo_folder):
+    frames = read_frames(demo_folder)
+    both = concatenate([frames, frames])  # two folders whose demonstrations are both numbered from 0
+    assert len(both) == 2 * len(frames) and both.demo_starts().sum() == 2 * frames.demo_starts().sum()
+    labels = both.chunk_labels(4)
+    np.testing.assert_array_equal(labels[len(frames) - 1], np.repeat(frames.actions[-1:], 4, axis=0))  # no run-on
+    np.testing.assert_array_equal(labels[len(frames):], frames.chunk_labels(4))
+
+
 def test_no_ops_are_the_frames_that_command_nothing_new():
     move, still = [0.02, 0, -0.01, 0, 0, 0], [0.0004, 0, 0, 0, 0, 0]  # under a millimetre counts as still
     actions = np.array([[*move, 1], [*still, 1], [*still, 0], [*still, 0], [*still, 0], [*move, 0]], np.float32)
@@ -70,7 +79,7 @@ def test_no_ops_are_the_frames_that_command_nothing_new():
 
 def test_the_no_op_weight_weights_each_sample_of_the_loss(demo_folder):
     frames = read_frames(demo_folder)
-    trained = new_model(frames, TrainSettings(str(demo_folder), None, 1).size, seed=0)
+    trained = new_model(frames, TrainSettings((str(demo_folder),), None, 1).size, seed=0)
     labels = token_labels(frames, trained.processor)
     prompts = [trained.processor.prompt_ids(text) for text in frames.instructions]
 
@@ -86,7 +95,7 @@ def test_the_no_op_weight_weights_each_sample_of_the_loss(demo_folder):
 
 def test_soft_targets_put_most_mass_on_the_label_and_spread_the_rest_over_nearby_bins(demo_folder):
     frames = read_frames(demo_folder)
-    trained = new_model(frames, TrainSettings(str(demo_folder), None, 1).size, seed=0)
+    trained = new_model(frames, TrainSettings((str(demo_folder),), None, 1).size, seed=0)
     processor, vocabulary = trained.processor, trained.model.config.text.vocab_size
     labels = token_labels(frames, processor)[:8]
     targets = SoftTargets(processor, 0.1, vocabulary)(labels)
@@ -110,7 +119,7 @@ def test_soft_targets_put_most_mass_on_the_label_and_spread_the_rest_over_nearby
 
 def test_smooth_action_rows_start_nearby_bins_alike_and_leave_the_rest(demo_folder):
     frames = read_frames(demo_folder)
-    size = TrainSettings(str(demo_folder), None, 1).size
+    size = TrainSettings((str(demo_folder),), None, 1).size
     initial = new_model(frames, size, seed=0)
     plain, smooth = initial.model, new_model(frames, size, seed=0, action_rows=0.3).model
     blocks = decoded_values(initial.processor)
@@ -209,3 +218,7 @@ def test_the_command_trains_the_named_size_and_refuses_bad_settings(demo_folder,
         result = subprocess.run([*command, "--out", str(tmp_path / "refused"), flag, value],
                                 capture_output=True, text=True, timeout=120)
         assert result.returncode == 2 and flag in result.stderr and not (tmp_path / "refused").exists()
+    twice = [*command[:5], str(demo_folder), *command[5:]]  # --data DIR DIR
+    result = subprocess.run([*twice, "--out", str(tmp_path / "refused")],
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 2 and "--data names a folder twice" in result.stderr.splitlines()[-1]
