@@ -33,6 +33,8 @@ from envs.layouts import sample_layout
 from envs.tasks import TASKS, get_task
 from policies.bridge_io import from_env_action
 from policies.scripted.expert import ExpertConfig, ScriptedExpert
+from policies.spatialvla import SpatialVLAPolicy
+from policies.spatialvla import load as load_spatialvla
 from simpler_scale.reference.dataset import (
     FORMAT,
     META_FILE,
@@ -142,11 +144,9 @@ def make_shard(folder: Path, task_name: str, shard: int, settings: DemoSettings,
 
 
 @functools.lru_cache(maxsize=1)
-def driver_policy(checkpoint: str):
-    """A worker's driver, loaded once (deferred: demonstrations without one never build a model)."""
-    from policies.spatialvla import load
-
-    return load(checkpoint, dtype="float32")
+def driver_policy(checkpoint: str) -> SpatialVLAPolicy:
+    """A process's driver, loaded once for all its shards."""
+    return load_spatialvla(checkpoint, dtype="float32")
 
 
 _ENV = {}  # a worker's env, rebuilt when its next shard is of another task

@@ -37,7 +37,7 @@ def test_runs_of_different_policies_read_together(tmp_path):
     assert both["asset_source"].str.match(r"(stand-in|official) sha256:[0-9a-f]{16} /").all()
 
 
-def test_ctrl_c_during_a_recorded_episode_leaves_only_its_partial_file_and_resume_redoes_it(tmp_path):
+def test_ctrl_c_during_a_recorded_run_keeps_every_finished_episode_whole_and_resume_redoes_the_cut_one(tmp_path):
     out = tmp_path / "run"
     args = [sys.executable, "-m", "simpler_scale.run", "--policy", "scripted", "--tasks", "cube", "--episodes", "0:2",
             "--set", f"env.max_steps={SHORT_EPISODE}", "--record", "--out", str(out), "--no-progress"]
@@ -52,7 +52,10 @@ def test_ctrl_c_during_a_recorded_episode_leaves_only_its_partial_file_and_resum
         if (out / "episodes.jsonl").exists() else set()
     complete = {int(p.name[len("episode"):][:3]) for p in recordings.glob("*.rrd")}
     partial = {int(p.name[len("episode"):][:3]) for p in recordings.glob("*.rrd.partial")}
-    assert complete == finished and len(partial) == 1 and not partial & complete
+    # every finished row has its whole recording; the one episode cut short left its partial file, or, stopped after
+    # its recording was closed but before its row was written, a whole file without a row (the resume redoes it)
+    unfinished = partial | (complete - finished)
+    assert finished <= complete and len(unfinished) == 1 and not partial & complete
     result = subprocess.run(args, capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr
     assert sorted(p.name for p in recordings.iterdir()) == ["episode000_seed0.rrd", "episode001_seed0.rrd"]
