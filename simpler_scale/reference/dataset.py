@@ -154,6 +154,8 @@ def read_frames(folder: Path, tasks: list[str] | None = None) -> Frames:
 def concatenate(parts: list[Frames]) -> Frames:
     """Several folders' frames as one set, each folder's demonstrations numbered after the previous folder's (two
     folders' demo 0 never run together into one demonstration)."""
+    if len(parts) == 1:  # the usual single folder: its images (gigabytes) are not copied
+        return parts[0]
     sizes = sorted({part.images.shape[1] for part in parts})
     if len(sizes) > 1:
         raise DatasetError(f"the folders store images of different sizes ({', '.join(map(str, sizes))} px)")

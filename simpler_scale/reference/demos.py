@@ -12,8 +12,8 @@ in any order, by any worker, and a resumed run makes exactly the data an uninter
 With a ``driver`` checkpoint the data is DAgger-style: the policy acts first, for a drawn number of steps while the
 expert is still reaching for the source, and the expert labels the states the policy leads to (its early closings,
 its wrong turns); then the expert takes over, as above, from wherever the policy left the arm (lifting, if the
-policy's turn ended in a grasp). The policy decodes
-greedily, so these demonstrations too are functions of (seed, task, demo index) and the checkpoint.
+policy's turn ended in a grasp). The policy decodes greedily, so these demonstrations too are functions of (seed,
+task, demo index) and the checkpoint.
 """
 
 from __future__ import annotations
