@@ -9,7 +9,6 @@ import signal
 import subprocess
 import sys
 import threading
-import time
 
 import pytest
 
@@ -97,10 +96,10 @@ def test_a_killed_worker_requeues_its_episode_and_every_episode_runs_once(tmp_pa
     job = make_job(tmp_path, "fault", "scripted", "greedy", range(2), "privileged")
     executor = RayExecutor(workers=1, batch_size=1)
     thread, outcome = run_in_thread(executor, job)
-    wait_for("the first row", lambda: len(job.store.rows()) >= 1)  # the driver has handed episode 1 out by now
-    victim = executor.worker_pids()[0]
-    time.sleep(1.0)  # into episode 1 (an episode takes seconds)
-    os.kill(victim, signal.SIGKILL)
+    wait_for("the first row", lambda: len(job.store.rows()) >= 1)
+    # at once, no sleep (one could outlast a shortened episode on a fast machine): the driver hands episode 1 out
+    # right after writing row 0, so its call is on its way or playing, and dies with the worker either way
+    os.kill(executor.worker_pids()[0], signal.SIGKILL)
     thread.join(timeout=WAIT_SECONDS)
     assert not thread.is_alive() and "error" not in outcome, outcome
     assert outcome["played"] == 2 and executor.restarts == 1
@@ -118,8 +117,7 @@ def test_an_episode_whose_worker_keeps_dying_ends_the_run_naming_it(tmp_path, ra
     executor = RayExecutor(workers=1, batch_size=1, max_retries=0)
     thread, outcome = run_in_thread(executor, job)
     wait_for("a Ray worker's pid", lambda: executor.worker_pids())
-    time.sleep(2.0)  # inside episode 0 (making the env alone takes longer)
-    os.kill(executor.worker_pids()[0], signal.SIGKILL)
+    os.kill(executor.worker_pids()[0], signal.SIGKILL)  # at once: episode 0's call is on its way or making its env
     thread.join(timeout=WAIT_SECONDS)
     assert isinstance(outcome.get("error"), ExecutorError), outcome
     assert "doomed: carrot episode 0 seed 0: the worker playing it died 1 times" in str(outcome["error"])

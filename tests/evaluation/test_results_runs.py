@@ -7,7 +7,6 @@ import json
 import signal
 import subprocess
 import sys
-import time
 
 import pandas as pd
 import pyarrow.parquet as pq
@@ -38,13 +37,15 @@ def test_runs_of_different_policies_read_together(tmp_path):
 
 
 def test_ctrl_c_during_a_recorded_run_keeps_every_finished_episode_whole_and_resume_redoes_the_cut_one(tmp_path):
+    """The signal goes as soon as the first recording is being written, with no fixed sleep: SIMPLER's full 60 steps
+    (seconds even on a fast machine) leave the episode running when it lands. A sleep after the file appeared once
+    outlasted a shortened episode on a faster machine, and the signal fell between the two episodes."""
     out = tmp_path / "run"
     args = [sys.executable, "-m", "simpler_scale.run", "--policy", "scripted", "--tasks", "cube", "--episodes", "0:2",
-            "--set", f"env.max_steps={SHORT_EPISODE}", "--record", "--out", str(out), "--no-progress"]
+            "--record", "--out", str(out), "--no-progress"]
     recordings = out / "recordings" / "cube"
     process = subprocess.Popen(args, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     wait_for(f"a recording being written in {recordings}", lambda: list(recordings.glob("*.rrd.partial")), process)
-    time.sleep(1.0)  # a few steps into the episode (which takes seconds, longer on a loaded machine)
     process.send_signal(signal.SIGINT)
     _, stderr = process.communicate(timeout=WAIT_SECONDS)
     assert process.returncode == 130, stderr
