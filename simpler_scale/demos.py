@@ -5,8 +5,8 @@
 The scripted expert on held-out layouts with translation noise, its corrective labels recorded
 (``simpler_scale.reference.demos``; with ``--driver`` a checkpoint acts first and the expert labels where it leads);
 Parquet shards + statistics in DIR (``simpler_scale.reference.dataset``). Rerun the same command to resume: finished
-shards are kept. Exit code 2 with one line for bad settings or a folder made with other settings; 130 on Ctrl-C (the
-shards written so far stay).
+shards are kept. Exit code 2 with one line for bad settings or a folder made with other settings; 130 on Ctrl-C, 143
+on SIGTERM (the shards written so far stay).
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from tqdm import tqdm
 
 from envs.tasks import parse_tasks
 from policies.checkpoints import CheckpointError
-from simpler_scale.evaluation.exits import EXIT_DONE, EXIT_INTERRUPTED, EXIT_USAGE, error_line
+from simpler_scale.evaluation.exits import EXIT_DONE, EXIT_USAGE, error_line, interrupted, signals_as_interruptions
 from simpler_scale.reference.dataset import DatasetError
 from simpler_scale.reference.demos import DemoSettings, check_resumable, driver_policy, generate, pending
 from simpler_scale.results.folder import FolderError, prepare_folder
@@ -66,28 +66,29 @@ def main(argv: list[str] | None = None) -> int:
         print(error_line(error), file=sys.stderr)
         return EXIT_USAGE
     try:
-        settings = DemoSettings(tasks, args.episodes, args.noise, args.noise_share, args.image_size, args.seed,
-                                driver=checked_driver(args.driver, args.image_size), driver_steps=args.driver_steps)
-        out = prepare_folder(args.out)
-        check_resumable(out, settings)
-        todo = pending(out, settings)
-        done = len(settings.shards()) - len(todo)
-        print(f"{len(todo)} of {len(settings.shards())} shards to make in {out}" + (f" ({done} kept)" if done else ""),
-              file=sys.stderr)
-        kept = frames = 0
-        with tqdm(total=len(todo), unit="shard", disable=args.no_progress, file=sys.stderr) as bar:
-            for task, shard, shard_kept, shard_frames in generate(out, settings, args.workers):
-                kept, frames = kept + shard_kept, frames + shard_frames
-                bar.set_postfix(demos=kept, frames=frames)
-                bar.update()
-                if args.no_progress:
-                    print(f"{task} shard {shard}: {shard_kept} demos kept, {shard_frames} frames", file=sys.stderr)
+        with signals_as_interruptions():
+            settings = DemoSettings(tasks, args.episodes, args.noise, args.noise_share, args.image_size, args.seed,
+                                    driver=checked_driver(args.driver, args.image_size), driver_steps=args.driver_steps)
+            out = prepare_folder(args.out)
+            check_resumable(out, settings)
+            todo = pending(out, settings)
+            done = len(settings.shards()) - len(todo)
+            print(f"{len(todo)} of {len(settings.shards())} shards to make in {out}"
+                  + (f" ({done} kept)" if done else ""), file=sys.stderr)
+            kept = frames = 0
+            with tqdm(total=len(todo), unit="shard", disable=args.no_progress, file=sys.stderr) as bar:
+                for task, shard, shard_kept, shard_frames in generate(out, settings, args.workers):
+                    kept, frames = kept + shard_kept, frames + shard_frames
+                    bar.set_postfix(demos=kept, frames=frames)
+                    bar.update()
+                    if args.no_progress:
+                        print(f"{task} shard {shard}: {shard_kept} demos kept, {shard_frames} frames",
+                              file=sys.stderr)
     except (DatasetError, FolderError, CheckpointError) as error:
         print(error_line(error), file=sys.stderr)
         return EXIT_USAGE
-    except KeyboardInterrupt:
-        print("interrupted: the shards written so far are kept; rerun the command to resume", file=sys.stderr)
-        return EXIT_INTERRUPTED
+    except KeyboardInterrupt as interruption:
+        return interrupted(interruption, "the shards written so far are kept; rerun the command to resume")
     print(f"wrote {out}: {kept} demonstrations, {frames} frames made now", file=sys.stderr)
     return EXIT_DONE
 

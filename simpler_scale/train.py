@@ -6,7 +6,7 @@ Behaviour cloning of the SpatialVLA architecture on ``simpler_scale.demos`` fold
 (``simpler_scale.reference.training``). CKPT becomes a checkpoint folder in the official layout (``--policy
 spatialvla --checkpoint CKPT``), with ``train_log.jsonl`` and a resumable ``train_state/``: rerun the same command
 to continue an interrupted run, or with a larger ``--steps`` to train further. Exit code 2 with one line for bad
-settings; 130 on Ctrl-C (the last saved state stays).
+settings; 130 on Ctrl-C, 143 on SIGTERM (the last saved state stays).
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from tqdm import tqdm
 
 from envs.tasks import parse_tasks
 from policies.checkpoints import CheckpointError
-from simpler_scale.evaluation.exits import EXIT_DONE, EXIT_INTERRUPTED, EXIT_USAGE, error_line
+from simpler_scale.evaluation.exits import EXIT_DONE, EXIT_USAGE, error_line, interrupted, signals_as_interruptions
 from simpler_scale.reference.dataset import DatasetError
 from simpler_scale.reference.training import MODEL_SIZES, STATE, TrainingError, TrainSettings, train
 from simpler_scale.results.folder import FolderError, prepare_folder
@@ -74,30 +74,30 @@ def main(argv: list[str] | None = None) -> int:
         print(error_line(error), file=sys.stderr)
         return EXIT_USAGE
     try:
-        settings = TrainSettings(tuple(map(str, folders)), tasks, args.steps, args.batch_size, args.lr,
-                                 seed=args.seed, init=str(args.init.resolve()) if args.init else None,
-                                 no_op_weight=args.no_op_weight, size=MODEL_SIZES[args.size],
-                                 label_kernel=args.label_kernel, shift=args.shift, scene_weight=args.scene_weight,
-                                 action_rows=args.action_rows)
-        out = prepare_folder(args.out)
-        resumed = (out / STATE / "state.json").exists()
-        with tqdm(total=args.steps, unit="step", disable=args.no_progress, file=sys.stderr) as bar:
-            def progress(record: dict) -> None:
-                bar.n = record["step"]
-                bar.set_postfix(loss=record["loss"], acc=record["token_accuracy"])
-                if args.no_progress:
-                    print(f"step {record['step']}: loss {record['loss']:.4f}, token accuracy "
-                          f"{record['token_accuracy']:.3f}", file=sys.stderr)
+        with signals_as_interruptions():
+            settings = TrainSettings(tuple(map(str, folders)), tasks, args.steps, args.batch_size, args.lr,
+                                     seed=args.seed, init=str(args.init.resolve()) if args.init else None,
+                                     no_op_weight=args.no_op_weight, size=MODEL_SIZES[args.size],
+                                     label_kernel=args.label_kernel, shift=args.shift, scene_weight=args.scene_weight,
+                                     action_rows=args.action_rows)
+            out = prepare_folder(args.out)
+            resumed = (out / STATE / "state.json").exists()
+            with tqdm(total=args.steps, unit="step", disable=args.no_progress, file=sys.stderr) as bar:
+                def progress(record: dict) -> None:
+                    bar.n = record["step"]
+                    bar.set_postfix(loss=record["loss"], acc=record["token_accuracy"])
+                    if args.no_progress:
+                        print(f"step {record['step']}: loss {record['loss']:.4f}, token accuracy "
+                              f"{record['token_accuracy']:.3f}", file=sys.stderr)
 
-            if resumed:
-                print(f"resuming the training in {out}", file=sys.stderr)
-            train(out, settings, progress)
+                if resumed:
+                    print(f"resuming the training in {out}", file=sys.stderr)
+                train(out, settings, progress)
     except (DatasetError, TrainingError, FolderError, CheckpointError) as error:
         print(error_line(error), file=sys.stderr)
         return EXIT_USAGE
-    except KeyboardInterrupt:
-        print("interrupted: rerun the command to resume from the last saved state", file=sys.stderr)
-        return EXIT_INTERRUPTED
+    except KeyboardInterrupt as interruption:
+        return interrupted(interruption, "rerun the command to resume from the last saved state")
     print(f"wrote {out} (--policy spatialvla --checkpoint {out})", file=sys.stderr)
     return EXIT_DONE
 

@@ -9,7 +9,6 @@ from __future__ import annotations
 import contextlib
 import logging
 import os
-import signal
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -25,19 +24,23 @@ from simpler_scale.evaluation.config import ConfigError
 from simpler_scale.evaluation.executors import ExecutorError, execute_jobs
 from simpler_scale.evaluation.executors.local import WorkerHolder
 from simpler_scale.evaluation.executors.queue import RunJob, plan_work
-from simpler_scale.evaluation.exits import EXIT_FAILED, EXIT_INTERRUPTED, EXIT_TERMINATED, EXIT_USAGE, error_line
+from simpler_scale.evaluation.exits import (
+    EXIT_FAILED,
+    EXIT_USAGE,
+    Terminated,
+    error_line,
+    interrupted,
+    signals_as_interruptions,
+)
 from simpler_scale.evaluation.grid import SweepError
 from simpler_scale.evaluation.run_folder import RunLock, check_compatible, claim, covered_plan
 from simpler_scale.results.folder import FolderError, prepare_folder
 
 log = logging.getLogger("simpler_scale")
 
+
 class UsageError(Exception):
     """A mistake in the command line: reported in one message, exit code 2."""
-
-
-class Terminated(KeyboardInterrupt):
-    """SIGTERM, raised where Ctrl-C would be so both stop a command the same way."""
 
 
 USER_ERRORS = (UsageError, ConfigError, MethodError, FolderError, CheckpointError, policies.PolicyOptionError,
@@ -48,15 +51,11 @@ FAILURES = (ExecutorError, EnvWorkerError)
 """A run that could not finish though its input is right: exit code 1, the finished episodes are kept."""
 
 
-def _raise_terminated(signum, _frame) -> None:
-    raise Terminated(signal.Signals(signum).name)
-
-
 def run_command(body: Callable[[], int]) -> int:
-    """Runs a command's ``body`` with SIGTERM raising ``Terminated``; maps how it ended to the exit code."""
-    previous = signal.signal(signal.SIGTERM, _raise_terminated)
+    """Runs a command's ``body`` with its signals as interruptions; maps how it ended to the exit code."""
     try:
-        return body()
+        with signals_as_interruptions():
+            return body()
     except USER_ERRORS as error:
         print(error_line(error), file=sys.stderr)
         return EXIT_USAGE
@@ -64,12 +63,7 @@ def run_command(body: Callable[[], int]) -> int:
         log.error("%s; finished episodes are saved, re-run the same command to resume", error_line(error))
         return EXIT_FAILED
     except KeyboardInterrupt as interruption:
-        terminated = isinstance(interruption, Terminated)
-        print(f"{'terminated' if terminated else 'interrupted'}: finished episodes are saved; re-run the same "
-              f"command to resume", file=sys.stderr)
-        return EXIT_TERMINATED if terminated else EXIT_INTERRUPTED
-    finally:
-        signal.signal(signal.SIGTERM, previous)
+        return interrupted(interruption, "finished episodes are saved; re-run the same command to resume")
 
 
 def run_log_handler(path: Path) -> logging.Handler:
@@ -150,9 +144,10 @@ class ClaimedRuns:
         """Plays every pending episode; an interruption is logged with what is done, then raised on."""
         before = sum(len(job.store.done_keys()) for job in self.jobs)
         try:
-            execute_jobs(self.jobs, executor=self.executor, workers=self.workers, batch_size=self.batch_size,
-                         ray_address=self.ray_address, progress=self.progress, description=description,
-                         holder=self.holder)
+            with signals_as_interruptions():  # an error a signal caused while playing is logged as the signal
+                execute_jobs(self.jobs, executor=self.executor, workers=self.workers, batch_size=self.batch_size,
+                             ray_address=self.ray_address, progress=self.progress, description=description,
+                             holder=self.holder)
         except KeyboardInterrupt as interruption:
             done = [job.store.done_keys() for job in self.jobs]
             planned = sum(len(keys & {s.key for s in job.specs}) for keys, job in zip(done, self.jobs, strict=True))
