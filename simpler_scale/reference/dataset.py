@@ -130,7 +130,41 @@ def write_json(path: Path, value: dict) -> None:
 
 def read_frames(folder: Path, tasks: list[str] | None = None) -> Frames:
     """Every frame of the finished dataset in ``folder`` (of ``tasks`` only, if given)."""
-    folder = Path(folder)
+    return read_folders([folder], tasks)
+
+
+def read_folders(folders: list[Path], tasks: list[str] | None = None) -> Frames:
+    """Several folders' frames as one set, each folder's demonstrations numbered after the previous folder's (two
+    folders' demo 0 never run together into one demonstration). The images (gigabytes) are decoded folder by folder
+    straight into one array: never held twice, and only one folder's PNGs read at a time."""
+    folders = [Path(folder) for folder in folders]
+    tables = [_sorted_frames(folder, tasks, [name for name in SCHEMA.names if name != "image"]) for folder in folders]
+    offsets = np.cumsum([0] + [pc.max(table["demo"]).as_py() + 1 for table in tables[:-1]])
+    images = None
+    row = 0
+    for folder in folders:
+        for png in _sorted_frames(folder, tasks, ["task", "demo", "frame", "image"])["image"].to_pylist():
+            image = decode_image(png)
+            if images is None:
+                images = np.empty((sum(table.num_rows for table in tables), *image.shape), np.uint8)
+            elif image.shape != images.shape[1:]:
+                raise DatasetError(f"the folders store images of different sizes ({images.shape[1]} px, "
+                                   f"{image.shape[0]} px in {folder})")
+            images[row] = image
+            row += 1
+
+    def column(name: str, **kwargs) -> np.ndarray:
+        return np.concatenate([np.asarray(table[name].to_pylist(), **kwargs) for table in tables])
+
+    demos = np.concatenate([table["demo"].to_numpy() + offset for table, offset in zip(tables, offsets, strict=True)])
+    return Frames(column("task"), demos, np.concatenate([table["frame"].to_numpy() for table in tables]),
+                  column("instruction"), images, column("action", dtype=np.float32),
+                  column("scene", dtype=np.float32).reshape(-1, 3, 3))
+
+
+def _sorted_frames(folder: Path, tasks: list[str] | None, columns: list[str]) -> pa.Table:
+    """``columns`` of the finished dataset in ``folder`` (of ``tasks`` only, if given), in (task, demo, frame)
+    order."""
     meta = read_meta(folder)
     if not (folder / STATISTICS_FILE).exists():
         raise DatasetError(f"{folder} is unfinished (no {STATISTICS_FILE}); rerun the same "
@@ -138,32 +172,13 @@ def read_frames(folder: Path, tasks: list[str] | None = None) -> Frames:
     unknown = sorted(set(tasks or ()) - set(meta["tasks"]))
     if unknown:
         raise DatasetError(f"{folder} has no demonstrations of {', '.join(unknown)} (it has {', '.join(meta['tasks'])})")
-    table = _read_shards(folder)
+    table = _read_shards(folder, columns)
     if tasks is not None:
         table = table.filter(pc.is_in(table["task"], pa.array(tasks)))
     table = table.sort_by([("task", "ascending"), ("demo", "ascending"), ("frame", "ascending")])
     if table.num_rows == 0:
         raise DatasetError(f"{folder} holds no frames" + (f" of {', '.join(tasks)}" if tasks else ""))
-    images = np.stack([decode_image(png) for png in table["image"].to_pylist()])
-    return Frames(np.asarray(table["task"].to_pylist()), np.asarray(table["demo"].to_numpy()),
-                  np.asarray(table["frame"].to_numpy()), np.asarray(table["instruction"].to_pylist()), images,
-                  np.asarray(table["action"].to_pylist(), dtype=np.float32),
-                  np.asarray(table["scene"].to_pylist(), dtype=np.float32).reshape(-1, 3, 3))
-
-
-def concatenate(parts: list[Frames]) -> Frames:
-    """Several folders' frames as one set, each folder's demonstrations numbered after the previous folder's (two
-    folders' demo 0 never run together into one demonstration)."""
-    if len(parts) == 1:  # the usual single folder: its images (gigabytes) are not copied
-        return parts[0]
-    sizes = sorted({part.images.shape[1] for part in parts})
-    if len(sizes) > 1:
-        raise DatasetError(f"the folders store images of different sizes ({', '.join(map(str, sizes))} px)")
-    offsets = np.cumsum([0] + [int(part.demos.max()) + 1 for part in parts[:-1]])
-    demos = np.concatenate([part.demos + offset for part, offset in zip(parts, offsets, strict=True)])
-    joined = {name: np.concatenate([getattr(part, name) for part in parts])
-              for name in ("tasks", "frames", "instructions", "images", "actions", "scene")}
-    return Frames(demos=demos, **joined)
+    return table
 
 
 def _read_shards(folder: Path, columns: list[str] | None = None) -> pa.Table:

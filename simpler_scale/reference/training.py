@@ -54,7 +54,7 @@ from policies.spatialvla.tiny import (
     tiny_config_dict,
     tiny_tokenizer,
 )
-from simpler_scale.reference.dataset import DatasetError, Frames, action_statistics, concatenate, read_frames
+from simpler_scale.reference.dataset import DatasetError, Frames, action_statistics, read_folders
 from simpler_scale.results.folder import write_atomically
 
 STATE = "train_state"
@@ -370,7 +370,7 @@ def train(out: Path, settings: TrainSettings, on_step: Callable[[dict], None] = 
     """Trains (or resumes) into ``out``; ``on_step`` gets each logged record (step, loss, accuracy, lr, seconds)."""
     torch.manual_seed(settings.seed)
     tasks = list(settings.tasks) if settings.tasks else None
-    frames = concatenate([read_frames(Path(folder), tasks) for folder in settings.data])
+    frames = read_folders([Path(folder) for folder in settings.data], tasks)
     data = " + ".join(settings.data)
     trained = (initial_model(Path(settings.init)) if settings.init
                else new_model(frames, settings.size, settings.seed, settings.action_rows))

@@ -3,11 +3,15 @@
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 from dataclasses import replace
 
+import cv2
 import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
 import pytest
 import torch
 from safetensors.torch import load_file
@@ -15,7 +19,16 @@ from safetensors.torch import load_file
 from policies.spatialvla.loading import load
 from policies.spatialvla.processing import ActionStatistics
 from policies.spatialvla.tiny import gaussian_bin_policy
-from simpler_scale.reference.dataset import Frames, action_statistics, concatenate, read_frames
+from simpler_scale.reference.dataset import (
+    SHARDS,
+    DatasetError,
+    Frames,
+    action_statistics,
+    decode_image,
+    encode_image,
+    read_folders,
+    read_frames,
+)
 from simpler_scale.reference.training import (
     LOG,
     MODEL_SIZES,
@@ -61,11 +74,27 @@ def test_training_lowers_the_loss_and_writes_a_checkpoint_that_plays(demo_folder
 
 def test_folders_trained_as_one_set_keep_their_demonstrations_apart(demo_folder):
     frames = read_frames(demo_folder)
-    both = concatenate([frames, frames])  # two folders whose demonstrations are both numbered from 0
+    both = read_folders([demo_folder, demo_folder])  # two folders whose demonstrations are both numbered from 0
     assert len(both) == 2 * len(frames) and both.demo_starts().sum() == 2 * frames.demo_starts().sum()
+    for name in ("tasks", "frames", "instructions", "images", "actions", "scene"):  # each folder's frames, whole
+        np.testing.assert_array_equal(getattr(both, name), np.concatenate([getattr(frames, name)] * 2))
+    np.testing.assert_array_equal(both.demos, np.concatenate([frames.demos, frames.demos + frames.demos.max() + 1]))
     labels = both.chunk_labels(4)
     np.testing.assert_array_equal(labels[len(frames) - 1], np.repeat(frames.actions[-1:], 4, axis=0))  # no run-on
     np.testing.assert_array_equal(labels[len(frames):], frames.chunk_labels(4))
+
+
+def test_folders_of_different_image_sizes_are_refused(demo_folder, tmp_path):
+    smaller = tmp_path / "demos-56px"
+    shutil.copytree(demo_folder, smaller)
+    for path in (smaller / SHARDS).glob("*.parquet"):
+        table = pq.read_table(path)
+        pngs = [encode_image(cv2.resize(decode_image(png), (56, 56), interpolation=cv2.INTER_AREA))
+                for png in table["image"].to_pylist()]
+        pq.write_table(table.set_column(table.schema.get_field_index("image"), "image", pa.array(pngs)), path)
+    assert read_frames(smaller).images.shape[1:] == (56, 56, 3)
+    with pytest.raises(DatasetError, match=r"different sizes \(112 px, 56 px in "):
+        read_folders([demo_folder, smaller])
 
 
 def test_no_ops_are_the_frames_that_command_nothing_new():
