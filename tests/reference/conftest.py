@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import pytest
 
 from simpler_scale.reference.demos import DemoSettings, generate
@@ -22,3 +24,13 @@ def demo_folder(tmp_path_factory, monkeypatch_session_assets):
 def monkeypatch_session_assets():
     """The worker builds its env with ``make_env``, which finds the offline assets through SIMPLER_SHARED."""
     shared_path("maniskill-assets")
+
+
+def refusal(main: Callable[[list[str]], int], argv: list[str], capsys) -> tuple[int, str]:
+    """A command's ``main(argv)`` in this process (no interpreter and torch started per refused setting): its exit
+    code, argparse's ``SystemExit`` included, and what it wrote to stderr."""
+    try:
+        code = main(argv)
+    except SystemExit as exited:
+        code = exited.code
+    return code, capsys.readouterr().err.strip()

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from envs.layouts import Layout
+from simpler_scale.demos import main as demos_main
 from simpler_scale.reference.dataset import (
     META_FILE,
     STATISTICS_FILE,
@@ -19,7 +20,7 @@ from simpler_scale.reference.dataset import (
     shard_path,
 )
 from simpler_scale.reference.demos import DemoSettings, check_resumable, driver_policy, pending, play_demo
-from tests.reference.conftest import SETTINGS
+from tests.reference.conftest import SETTINGS, refusal
 
 pytestmark = pytest.mark.sim
 
@@ -89,18 +90,16 @@ def test_a_rerun_keeps_the_shards_and_other_settings_are_refused(demo_folder):
         check_resumable(demo_folder, noisier)
 
 
-def test_the_command_refuses_bad_settings_in_one_line(tmp_path, demo_folder):
+def test_the_command_refuses_bad_settings_in_one_line(tmp_path, demo_folder, capsys):
     result = subprocess.run([sys.executable, "-m", "simpler_scale.demos", "--out", str(demo_folder),
                              "--tasks", "carrot", "--episodes", "1", "--noise", "0.1"],
                             capture_output=True, text=True, timeout=120)
     assert result.returncode == 2
     assert result.stderr.splitlines()[-1].startswith("error: ") and "noise" in result.stderr.splitlines()[-1]
-    result = subprocess.run([sys.executable, "-m", "simpler_scale.demos", "--out", str(tmp_path / "d"),
-                             "--tasks", "teapot"], capture_output=True, text=True, timeout=120)
-    assert result.returncode == 2 and result.stderr.strip().startswith("error: unknown task 'teapot'")
-    result = subprocess.run([sys.executable, "-m", "simpler_scale.demos", "--out", str(tmp_path / "d"),
-                             "--tasks", "carrot", "--driver", "tiny"], capture_output=True, text=True, timeout=120)
-    assert result.returncode == 2 and "pass --image-size 224" in result.stderr.splitlines()[-1]
+    code, stderr = refusal(demos_main, ["--out", str(tmp_path / "d"), "--tasks", "teapot"], capsys)
+    assert code == 2 and stderr.startswith("error: unknown task 'teapot'") and "\n" not in stderr
+    code, stderr = refusal(demos_main, ["--out", str(tmp_path / "d"), "--tasks", "carrot", "--driver", "tiny"], capsys)
+    assert code == 2 and stderr.startswith("error: ") and "pass --image-size 224" in stderr and "\n" not in stderr
     assert not (tmp_path / "d").exists()  # refused before any folder or env is made
 
 

@@ -45,6 +45,8 @@ from simpler_scale.reference.training import (
     token_labels,
     train,
 )
+from simpler_scale.train import main as train_main
+from tests.reference.conftest import refusal
 
 pytestmark = pytest.mark.sim
 
@@ -233,21 +235,18 @@ def test_an_interrupted_run_resumes_to_the_same_weights(demo_folder, tmp_path):
         np.testing.assert_array_equal(first[name].numpy(), second[name].numpy(), err_msg=name)
 
 
-def test_the_command_trains_the_named_size_and_refuses_bad_settings(demo_folder, tmp_path):
-    command = [sys.executable, "-m", "simpler_scale.train", "--data", str(demo_folder), "--steps", "1",
-               "--batch-size", "4", "--no-progress"]
-    result = subprocess.run([*command, "--out", str(tmp_path / "base"), "--size", "base"],
-                            capture_output=True, text=True, timeout=300)
+def test_the_command_trains_the_named_size_and_refuses_bad_settings(demo_folder, tmp_path, capsys):
+    arguments = ["--data", str(demo_folder), "--steps", "1", "--batch-size", "4", "--no-progress"]
+    result = subprocess.run([sys.executable, "-m", "simpler_scale.train", *arguments, "--out", str(tmp_path / "base"),
+                             "--size", "base"], capture_output=True, text=True, timeout=300)
     assert result.returncode == 0, result.stderr
     vision = json.loads((tmp_path / "base" / "config.json").read_text())["vision_config"]
     base = MODEL_SIZES["base"]
     assert (vision["hidden_size"], vision["num_hidden_layers"]) == (base.vision_width, base.vision_layers)
+    refused = ["--out", str(tmp_path / "refused")]
     for flag, value in (("--size", "huge"), ("--no-op-weight", "0"), ("--label-kernel", "-1"), ("--shift", "-1"),
                         ("--scene-weight", "-1"), ("--action-rows", "-0.1")):
-        result = subprocess.run([*command, "--out", str(tmp_path / "refused"), flag, value],
-                                capture_output=True, text=True, timeout=120)
-        assert result.returncode == 2 and flag in result.stderr and not (tmp_path / "refused").exists()
-    twice = [*command[:5], str(demo_folder), *command[5:]]  # --data DIR DIR
-    result = subprocess.run([*twice, "--out", str(tmp_path / "refused")],
-                            capture_output=True, text=True, timeout=120)
-    assert result.returncode == 2 and "--data names a folder twice" in result.stderr.splitlines()[-1]
+        code, stderr = refusal(train_main, [*arguments, *refused, flag, value], capsys)
+        assert code == 2 and flag in stderr.splitlines()[-1] and not (tmp_path / "refused").exists()
+    code, stderr = refusal(train_main, [*arguments[:2], str(demo_folder), *arguments[2:], *refused], capsys)
+    assert code == 2 and "--data names a folder twice" in stderr.splitlines()[-1]
