@@ -36,13 +36,6 @@ def _interruption(signum: int) -> KeyboardInterrupt:
     return Terminated(signal.Signals(signum).name) if signum == signal.SIGTERM else KeyboardInterrupt()
 
 
-def _raise_interruption(received: list[int]):
-    def handler(signum: int, _frame) -> None:
-        received.append(signum)
-        raise _interruption(signum)
-    return handler
-
-
 @contextlib.contextmanager
 def signals_as_interruptions() -> Iterator[None]:
     """Within: Ctrl-C raises ``KeyboardInterrupt`` and SIGTERM ``Terminated``, and whatever exception then leaves
@@ -51,7 +44,11 @@ def signals_as_interruptions() -> Iterator[None]:
     IK reports ``TypeError: incompatible function arguments``); the signal is recorded, so it is still what ends the
     command. A signal that the process ignores (a background job's SIGINT) stays ignored."""
     received: list[int] = []
-    handler = _raise_interruption(received)
+
+    def handler(signum: int, _frame) -> None:
+        received.append(signum)
+        raise _interruption(signum)
+
     previous = {signum: signal.getsignal(signum) for signum in (signal.SIGINT, signal.SIGTERM)}
     for signum, before in previous.items():
         if before != signal.SIG_IGN:
