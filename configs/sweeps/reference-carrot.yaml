@@ -1,5 +1,5 @@
 # The one reference checkpoint that succeeds (reference-carrot, trained on carrot alone): every decoding method
-# against greedy on SIMPLER's 24 carrot setups × three seeds. ~70 min on 2 CPU cores at B = 8.
+# against greedy on SIMPLER's 24 carrot setups × three seeds. ~55 min on 2 CPU cores at B = 8 (README, item 14).
 #   python -m simpler_scale.sweep configs/sweeps/reference-carrot.yaml --batch-size 8
 name: reference-carrot
 tasks: [carrot]
