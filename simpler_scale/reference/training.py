@@ -353,6 +353,24 @@ def restore_state(folder: Path, modules: nn.ModuleDict, optimizer: torch.optim.O
     return int(state["step"])
 
 
+def trim_log(path: Path, step: int) -> float:
+    """Drops the log's records after ``step`` (work the resume redoes, so each step keeps one record) and returns the
+    training seconds recorded until then, from which the resumed run's times go on."""
+    if not path.exists():
+        return 0.0
+    kept = []
+    for line in path.read_text().splitlines():
+        try:
+            record = json.loads(line)
+        except json.JSONDecodeError:  # a line cut by a crash: past the saved step
+            break
+        if record["step"] > step:
+            break
+        kept.append(record)
+    write_atomically(path, lambda temp: temp.write_text("".join(json.dumps(record) + "\n" for record in kept)))
+    return kept[-1]["seconds"] if kept else 0.0
+
+
 def export(out: Path, trained: Model) -> None:
     """The official checkpoint files in OUT, each replaced atomically (written to a scratch folder first)."""
     scratch = out / ".export"
@@ -397,7 +415,7 @@ def train(out: Path, settings: TrainSettings, on_step: Callable[[dict], None] = 
                                   weight_decay=settings.weight_decay)
     out.mkdir(parents=True, exist_ok=True)
     step = restore_state(out / STATE, trainable, optimizer, settings)
-    started = time.perf_counter()
+    started = time.perf_counter() - trim_log(out / LOG, step)
     with open(out / LOG, "a") as log:
         while step < settings.steps:
             index = batch_indices(len(frames), settings.batch_size, settings.seed, step)

@@ -44,6 +44,7 @@ from simpler_scale.reference.training import (
     shifted,
     token_labels,
     train,
+    trim_log,
 )
 from simpler_scale.train import main as train_main
 from tests.reference.conftest import refusal
@@ -215,7 +216,7 @@ def test_a_shift_moves_each_image_by_at_most_the_given_pixels():
     np.testing.assert_array_equal(moved, shifted(images, 2, np.random.default_rng(1)))  # seeded
 
 
-def test_an_interrupted_run_resumes_to_the_same_weights(demo_folder, tmp_path):
+def test_an_interrupted_run_resumes_to_the_same_weights_and_one_log_record_per_step(demo_folder, tmp_path):
     straight, resumed = tmp_path / "straight", tmp_path / "resumed"
     # soft targets, shifts, smooth rows and the scene target resume as well
     six = replace(settings(demo_folder, 6), label_kernel=0.1, shift=2, action_rows=0.3, scene_weight=1.0)
@@ -229,10 +230,25 @@ def test_an_interrupted_run_resumes_to_the_same_weights(demo_folder, tmp_path):
         train(resumed, six, interrupt, log_every=2, save_every=2)
     assert json.loads((resumed / STATE / "state.json").read_text())["step"] == 2  # saved at 2, stopped at 4
     train(resumed, six)
+    records = [json.loads(line) for line in (resumed / LOG).read_text().splitlines()]
+    assert [record["step"] for record in records] == [2, 6]  # step 4's record went with the work redone
+    assert records[1]["seconds"] >= records[0]["seconds"]  # the time goes on from the saved step
     first, second = load_file(str(straight / "model.safetensors")), load_file(str(resumed / "model.safetensors"))
     assert first.keys() == second.keys()
     for name in first:
         np.testing.assert_array_equal(first[name].numpy(), second[name].numpy(), err_msg=name)
+
+
+def test_a_resume_trims_the_log_to_the_saved_step_and_past_a_record_cut_by_a_crash(tmp_path):
+    log = tmp_path / LOG
+    log.write_text("".join(json.dumps({"step": step, "loss": 1.0, "seconds": step / 10}) + "\n"
+                           for step in (10, 20, 30)))
+    assert trim_log(log, 20) == 2.0
+    assert [json.loads(line)["step"] for line in log.read_text().splitlines()] == [10, 20]
+    log.write_text(log.read_text() + '{"step": 30, "lo')
+    assert trim_log(log, 20) == 2.0
+    assert [json.loads(line)["step"] for line in log.read_text().splitlines()] == [10, 20]
+    assert trim_log(tmp_path / "absent.jsonl", 0) == 0.0
 
 
 def test_the_command_trains_the_named_size_and_refuses_bad_settings(demo_folder, tmp_path, capsys):
