@@ -20,6 +20,7 @@ from tqdm import tqdm
 
 from envs.tasks import parse_tasks
 from policies.checkpoints import CheckpointError
+from policies.spatialvla.loading import shipped_folder
 from simpler_scale.evaluation.exits import EXIT_DONE, EXIT_USAGE, error_line, interrupted, signals_as_interruptions
 from simpler_scale.reference.dataset import DatasetError
 from simpler_scale.reference.training import MODEL_SIZES, STATE, TrainingError, TrainSettings, train
@@ -33,7 +34,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, required=True, help="the checkpoint folder (created, or resumed)")
     parser.add_argument("--steps", type=int, default=3000, help="optimizer steps in all (default 3000)")
     parser.add_argument("--tasks", default="all", help="the dataset's tasks to train on (default all)")
-    parser.add_argument("--init", type=Path, default=None, help="a checkpoint to fine-tune (keeps its tokenisation)")
+    parser.add_argument("--init", default=None,
+                        help="a checkpoint folder, or a shipped reference checkpoint's name (reference-carrot, ...), "
+                             "to fine-tune (keeps its tokenisation)")
     parser.add_argument("--size", choices=sorted(MODEL_SIZES), default="small",
                         help="the model size of a new model (default small; ignored with --init)")
     parser.add_argument("--batch-size", type=int, default=16)
@@ -66,6 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     folders = [folder.resolve() for folder in args.data]
     if len(set(folders)) < len(folders):
         parser.error(f"--data names a folder twice: {' '.join(map(str, args.data))}")
+    init = args.init and (shipped_folder(args.init) or Path(args.init))
     if args.threads:
         torch.set_num_threads(args.threads)
     try:
@@ -76,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with signals_as_interruptions():
             settings = TrainSettings(tuple(map(str, folders)), tasks, args.steps, args.batch_size, args.lr,
-                                     seed=args.seed, init=str(args.init.resolve()) if args.init else None,
+                                     seed=args.seed, init=str(init.resolve()) if init else None,
                                      no_op_weight=args.no_op_weight, size=MODEL_SIZES[args.size],
                                      label_kernel=args.label_kernel, shift=args.shift, scene_weight=args.scene_weight,
                                      action_rows=args.action_rows)

@@ -23,6 +23,12 @@ REFERENCE_CHECKPOINTS = ("reference", "reference-zero-shot", "reference-fine-tun
 """The reference VLA's shipped checkpoints (trained here by behaviour cloning: policies/spatialvla/reference/)."""
 
 
+def shipped_folder(checkpoint: str | Path) -> Path | None:
+    """The folder of the shipped reference checkpoint named ``checkpoint``, else None (so a name wins over a folder
+    of that name in the working directory, wherever a checkpoint is named)."""
+    return REFERENCE_FOLDER / str(checkpoint) if str(checkpoint) in REFERENCE_CHECKPOINTS else None
+
+
 def load(checkpoint: str | Path = DEFAULT_CHECKPOINT, device: str | torch.device = "cpu",
          dtype: torch.dtype | str | None = None, *, unnorm_key: str = DEFAULT_UNNORM_KEY) -> SpatialVLAPolicy:
     """The SpatialVLA policy from a checkpoint folder, a Hub id (online), ``"tiny"`` (untrained, no files),
@@ -37,8 +43,7 @@ def load(checkpoint: str | Path = DEFAULT_CHECKPOINT, device: str | torch.device
         weight_names(folder)
         SpatialVLAProcessor.from_folder(folder, bos_token_id=config.bos_token_id, unnorm_key=unnorm_key)
 
-    named = str(checkpoint) in REFERENCE_CHECKPOINTS
-    folder = REFERENCE_FOLDER / str(checkpoint) if named else resolve_checkpoint(checkpoint, validate_metadata)
+    folder = shipped_folder(checkpoint) or resolve_checkpoint(checkpoint, validate_metadata)
     config = read_config(folder)
     weight_files(folder)  # a folder without complete safetensors weights fails here, before anything is built
     processor = SpatialVLAProcessor.from_folder(folder, bos_token_id=config.bos_token_id, unnorm_key=unnorm_key)

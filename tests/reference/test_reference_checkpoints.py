@@ -16,8 +16,8 @@ MEASURED = [(0, False, 3.5144652966823835), (1, False, 3.6097405448348994)]
 (B = 2; a row never depends on the batch size)."""
 
 SOLVED_CARROT_EPISODE = 10
-"""A carrot episode ``reference-carrot`` solved with greedy decoding in the README's measured runs (items 7, 9
-and 10)."""
+"""A carrot episode ``reference-carrot`` solved with greedy decoding in every measured run (items 7, 9 and 10 of
+policies/spatialvla/reference/README.md)."""
 
 
 @pytest.mark.parametrize("name", REFERENCE_CHECKPOINTS)

@@ -16,7 +16,7 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from policies.spatialvla.loading import load
+from policies.spatialvla.loading import REFERENCE_FOLDER, load
 from policies.spatialvla.processing import ActionStatistics
 from policies.spatialvla.tiny import gaussian_bin_policy
 from simpler_scale.reference.dataset import (
@@ -249,6 +249,19 @@ def test_a_resume_trims_the_log_to_the_saved_step_and_past_a_record_cut_by_a_cra
     assert trim_log(log, 20) == 2.0
     assert [json.loads(line)["step"] for line in log.read_text().splitlines()] == [10, 20]
     assert trim_log(tmp_path / "absent.jsonl", 0) == 0.0
+
+
+def test_the_command_fine_tunes_a_shipped_checkpoint_by_name_and_keeps_its_tokenisation(demo_folder, tmp_path, capsys,
+                                                                                       monkeypatch):
+    monkeypatch.chdir(tmp_path)  # a bare name, with no folder of that name where the command runs
+    out = tmp_path / "fine-tuned"
+    code = train_main(["--init", "reference-carrot", "--data", str(demo_folder), "--out", str(out), "--steps", "1",
+                       "--batch-size", "4", "--no-progress"])
+    assert code == 0, capsys.readouterr().err
+    shipped = REFERENCE_FOLDER / "reference-carrot"
+    assert json.loads((out / "processor_config.json").read_text()) == json.loads(
+        (shipped / "processor_config.json").read_text())
+    assert json.loads((out / STATE / "state.json").read_text())["settings"]["init"] == str(shipped)
 
 
 def test_the_command_trains_the_named_size_and_refuses_bad_settings(demo_folder, tmp_path, capsys):
