@@ -69,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     folders = [folder.resolve() for folder in args.data]
     if len(set(folders)) < len(folders):
         parser.error(f"--data names a folder twice: {' '.join(map(str, args.data))}")
-    init = args.init and (shipped_folder(args.init) or Path(args.init))
+    init = str((shipped_folder(args.init) or Path(args.init)).resolve()) if args.init else None
     if args.threads:
         torch.set_num_threads(args.threads)
     try:
@@ -80,7 +80,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         with signals_as_interruptions():
             settings = TrainSettings(tuple(map(str, folders)), tasks, args.steps, args.batch_size, args.lr,
-                                     seed=args.seed, init=str(init.resolve()) if init else None,
+                                     seed=args.seed, init=init,
                                      no_op_weight=args.no_op_weight, size=MODEL_SIZES[args.size],
                                      label_kernel=args.label_kernel, shift=args.shift, scene_weight=args.scene_weight,
                                      action_rows=args.action_rows)
