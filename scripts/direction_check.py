@@ -1,7 +1,7 @@
-"""Does a trained reference checkpoint read the scene? On demonstration frames where the expert moves more than 1 cm
+"""Does a checkpoint trained by imitation read the scene? On demonstration frames where the expert moves more than 1 cm
 in xy, how often the greedy first translation token of the model's chunk points within 45° of the expert's xy
 direction, and their mean cosine ("stay" counts as cosine 0). A closed-loop success needs far more than chance
-(25 %, cosine 0); the README's reference section reports it for training and held-out demonstrations:
+(25 %, cosine 0); docs/imitation/record.md reports it for training and held-out demonstrations:
 
     .venv/bin/python scripts/direction_check.py CKPT DATA --tasks carrot --demos 130:160
 """
@@ -14,8 +14,8 @@ import numpy as np
 import torch
 
 from policies.spatialvla.loading import load
-from simpler_scale.reference.dataset import read_frames
-from simpler_scale.reference.training import decoded_values
+from simpler_scale.imitation.dataset import read_frames
+from simpler_scale.imitation.training import decoded_values
 
 
 def first_steps(policy, frames) -> np.ndarray:

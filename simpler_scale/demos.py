@@ -1,10 +1,10 @@
-"""Expert demonstrations for the reference VLA: ``python -m simpler_scale.demos --out DIR [--tasks all]
+"""Expert demonstrations for imitation learning: ``python -m simpler_scale.demos --out DIR [--tasks all]
 [--episodes 80] [--noise 0.4] [--noise-share 0.3] [--image-size 112] [--seed 0] [--workers 2] [--driver CKPT
 [--driver-steps 20]]``.
 
 The scripted expert on held-out layouts with translation noise, its corrective labels recorded
-(``simpler_scale.reference.demos``; with ``--driver`` a checkpoint acts first and the expert labels where it leads);
-Parquet shards + statistics in DIR (``simpler_scale.reference.dataset``). Rerun the same command to resume: finished
+(``simpler_scale.imitation.demos``; with ``--driver`` a checkpoint acts first and the expert labels where it leads);
+Parquet shards + statistics in DIR (``simpler_scale.imitation.dataset``). Rerun the same command to resume: finished
 shards are kept. Exit code 2 with one line for bad settings or a folder made with other settings; 130 on Ctrl-C, 143
 on SIGTERM (the shards written so far stay).
 """
@@ -20,8 +20,8 @@ from tqdm import tqdm
 from envs.tasks import parse_tasks
 from policies.checkpoints import CheckpointError
 from simpler_scale.evaluation.exits import EXIT_DONE, EXIT_USAGE, error_line, interrupted, signals_as_interruptions
-from simpler_scale.reference.dataset import DatasetError
-from simpler_scale.reference.demos import DemoSettings, check_resumable, driver_policy, generate, pending
+from simpler_scale.imitation.dataset import DatasetError
+from simpler_scale.imitation.demos import DemoSettings, check_resumable, driver_policy, generate, pending
 from simpler_scale.results.folder import FolderError, prepare_folder
 
 

@@ -1,9 +1,9 @@
-"""Train the reference VLA: ``python -m simpler_scale.train --data DIR [DIR …] --out CKPT [--steps 3000] [--tasks all]
+"""Train a SpatialVLA by imitation: ``python -m simpler_scale.train --data DIR [DIR …] --out CKPT [--steps 3000] [--tasks all]
 [--init CKPT] [--size small] [--batch-size 16] [--lr 1e-3] [--no-op-weight 1] [--label-kernel 0] [--shift 0]
 [--scene-weight 0] [--action-rows 0] [--seed 0]``.
 
 Behaviour cloning of the SpatialVLA architecture on ``simpler_scale.demos`` folders, on the CPU
-(``simpler_scale.reference.training``). CKPT becomes a checkpoint folder in the official layout (``--policy
+(``simpler_scale.imitation.training``). CKPT becomes a checkpoint folder in the official layout (``--policy
 spatialvla --checkpoint CKPT``), with ``train_log.jsonl`` and a resumable ``train_state/``: rerun the same command
 to continue an interrupted run, or with a larger ``--steps`` to train further. Exit code 2 with one line for bad
 settings; 130 on Ctrl-C, 143 on SIGTERM (the last saved state stays).
@@ -22,8 +22,8 @@ from envs.tasks import parse_tasks
 from policies.checkpoints import CheckpointError
 from policies.spatialvla.loading import shipped_folder
 from simpler_scale.evaluation.exits import EXIT_DONE, EXIT_USAGE, error_line, interrupted, signals_as_interruptions
-from simpler_scale.reference.dataset import DatasetError
-from simpler_scale.reference.training import MODEL_SIZES, STATE, TrainingError, TrainSettings, train
+from simpler_scale.imitation.dataset import DatasetError
+from simpler_scale.imitation.training import MODEL_SIZES, STATE, TrainingError, TrainSettings, train
 from simpler_scale.results.folder import FolderError, prepare_folder
 
 
@@ -35,7 +35,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--steps", type=int, default=3000, help="optimizer steps in all (default 3000)")
     parser.add_argument("--tasks", default="all", help="the dataset's tasks to train on (default all)")
     parser.add_argument("--init", default=None,
-                        help="a checkpoint folder, or a shipped reference checkpoint's name (reference-carrot, ...), "
+                        help="a checkpoint folder, or a shipped checkpoint's name (imitation-carrot), "
                              "to fine-tune (keeps its tokenisation)")
     parser.add_argument("--size", choices=sorted(MODEL_SIZES), default="small",
                         help="the model size of a new model (default small; ignored with --init)")

@@ -1,7 +1,7 @@
 """The import direction of issue 17, read from the source with ``ast`` (nothing is imported, no simulator needed).
 
     core → torch, numpy            envs, policies → core (never each other)      results → core
-    evaluation, reference → core, results, envs, policies      analysis → results (never torch)
+    evaluation, imitation → core, results, envs, policies      analysis → results (never torch)
     entry points (run, sweep, compare, analyze, convert, demos, train, bench) → anything; nothing imports them (bench
     may import bench)
 
@@ -32,8 +32,8 @@ MAY_IMPORT = {
     "simpler_scale.results": {"simpler_scale.core", "simpler_scale.results"},
     "simpler_scale.evaluation": {"simpler_scale.core", "simpler_scale.results", "envs", "policies",
                                  "simpler_scale.evaluation"},
-    "simpler_scale.reference": {"simpler_scale.core", "simpler_scale.results", "envs", "policies",
-                                "simpler_scale.reference"},
+    "simpler_scale.imitation": {"simpler_scale.core", "simpler_scale.results", "envs", "policies",
+                                "simpler_scale.imitation"},
     "simpler_scale.analysis": {"simpler_scale.results", "simpler_scale.analysis"},
 }
 """Layer → the project layers its modules may import (the root package ``simpler_scale`` may be imported by all)."""
@@ -237,8 +237,9 @@ def test_function_local_imports_say_why_they_are_deferred(modules):
     assert not problems, report(problems, "undeclared function-local imports")
 
 
-KNOWN = {"simpler_scale.core.methods", "simpler_scale.results.folder", "simpler_scale.run", "simpler_scale.bench.steps",
-         "simpler_scale.bench.decoding", "envs.tasks", "policies.checkpoints", "simpler_scale.evaluation.config"}
+KNOWN = {"simpler_scale.core.methods", "simpler_scale.results.folder", "simpler_scale.run",
+         "simpler_scale.bench.bench_steps",
+         "simpler_scale.bench.bench_decoding", "envs.tasks", "policies.checkpoints", "simpler_scale.evaluation.config"}
 
 
 @pytest.mark.parametrize(("module", "source", "rules"), [
@@ -258,8 +259,8 @@ KNOWN = {"simpler_scale.core.methods", "simpler_scale.results.folder", "simpler_
      ["nothing imports an entry point (simpler_scale.run)"]),
     ("simpler_scale.sweep", "from simpler_scale.run import main", ["nothing imports an entry point (simpler_scale.run)"]),
     ("simpler_scale.sweep", "import envs, policies, ray\nfrom simpler_scale.evaluation import config", []),
-    ("simpler_scale.bench.decoding", "from simpler_scale.bench import steps", []),
-    ("simpler_scale.bench.decoding", "from . import steps", []),
+    ("simpler_scale.bench.bench_decoding", "from simpler_scale.bench import bench_steps", []),
+    ("simpler_scale.bench.bench_decoding", "from . import bench_steps", []),
     ("simpler_scale.core.methods", "if TYPE_CHECKING:\n    import yaml\nelse:\n    import pydantic",
      ["core imports only torch, numpy and the standard library, not yaml",
       "core imports only torch, numpy and the standard library, not pydantic"]),
@@ -286,7 +287,7 @@ def f():
     import torch
 '''
     found = {imp.target: imp for imp in imports_of("simpler_scale.core.controller", source, KNOWN)}
-    assert layer("simpler_scale.checkpoints") is None and layer("simpler_scale.bench.steps") == "entry point"
+    assert layer("simpler_scale.checkpoints") is None and layer("simpler_scale.bench.bench_steps") == "entry point"
     assert found["simpler_scale.core.methods"].local is False
     assert found["simpler_scale.results.folder"].runs is False and found["math"].runs
     assert found["json"].local and not found["json"].commented

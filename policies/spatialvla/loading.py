@@ -10,7 +10,7 @@ from pathlib import Path
 
 import torch
 
-from policies.checkpoints import resolve_checkpoint, resolve_dtype, weight_files, weight_names
+from policies.checkpoints import CheckpointError, resolve_checkpoint, resolve_dtype, weight_files, weight_names
 from policies.spatialvla.configuration import read_config
 from policies.spatialvla.full import build_full_policy
 from policies.spatialvla.modeling import build_model, load_weights
@@ -18,22 +18,30 @@ from policies.spatialvla.policy import DEFAULT_CHECKPOINT, SpatialVLAPolicy
 from policies.spatialvla.processing import DEFAULT_UNNORM_KEY, SpatialVLAProcessor
 from policies.spatialvla.tiny import build_tiny_policy
 
-REFERENCE_FOLDER = Path(__file__).resolve().parent / "reference"
-REFERENCE_CHECKPOINTS = ("reference", "reference-zero-shot", "reference-fine-tuned", "reference-carrot")
-"""The reference VLA's shipped checkpoints (trained here by behaviour cloning: policies/spatialvla/reference/)."""
+SHIPPED_FOLDER = Path(__file__).resolve().parents[2] / "checkpoints"
+SHIPPED_CHECKPOINTS = ("imitation-carrot",)
+"""Checkpoints trained here by imitation of the scripted expert (``simpler_scale.imitation``), shipped in the
+repository's top-level ``checkpoints/`` folder (not in the wheel); their recipes and logs are in docs/imitation/."""
 
 
 def shipped_folder(checkpoint: str | Path) -> Path | None:
-    """The folder of the shipped reference checkpoint named ``checkpoint``, else None (so a name wins over a folder
-    of that name in the working directory, wherever a checkpoint is named)."""
-    return REFERENCE_FOLDER / str(checkpoint) if str(checkpoint) in REFERENCE_CHECKPOINTS else None
+    """The folder of the shipped checkpoint named ``checkpoint``, else None (so a name wins over a folder of that
+    name in the working directory, wherever a checkpoint is named)."""
+    if str(checkpoint) not in SHIPPED_CHECKPOINTS:
+        return None
+    folder = SHIPPED_FOLDER / str(checkpoint)
+    if not folder.is_dir():
+        raise CheckpointError(f"{checkpoint} is shipped in the repository's checkpoints/ folder, which this "
+                              f"installation lacks ({SHIPPED_FOLDER}); run from a clone of the repository or pass "
+                              f"the checkpoint's folder")
+    return folder
 
 
 def load(checkpoint: str | Path = DEFAULT_CHECKPOINT, device: str | torch.device = "cpu",
          dtype: torch.dtype | str | None = None, *, unnorm_key: str = DEFAULT_UNNORM_KEY) -> SpatialVLAPolicy:
     """The SpatialVLA policy from a checkpoint folder, a Hub id (online), ``"tiny"`` (untrained, no files),
     ``"random-full"`` (the full-size architecture with random weights, for timing; bfloat16 unless ``dtype``) or a
-    shipped reference checkpoint by name (``REFERENCE_CHECKPOINTS``)."""
+    shipped checkpoint by name (``SHIPPED_CHECKPOINTS``)."""
     if str(checkpoint) == "random-full":
         return build_full_policy(device=device, dtype=resolve_dtype(dtype, "bfloat16"), unnorm_key=unnorm_key)
     if str(checkpoint) == "tiny":

@@ -69,7 +69,7 @@ def tiny_tokenizer() -> Tokenizer:
 def tiny_config_dict(vocab_size: int, image_token_index: int, vision: dict | None = None,
                      text: dict | None = None) -> dict:
     """The tiny model's config.json contents; parsed by the same reader as real checkpoints. ``vision`` / ``text``
-    override sub-config fields (the reference VLA's sizes)."""
+    override sub-config fields (the imitation models' sizes)."""
     config = {
         "model_type": "spatialvla",
         "image_token_index": image_token_index,

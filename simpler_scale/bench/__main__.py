@@ -1,4 +1,7 @@
-"""Dispatches ``python -m simpler_scale.bench NAME [ARGS]`` to ``simpler_scale.bench.NAME.main(ARGS)``.
+"""Dispatches ``python -m simpler_scale.bench NAME [ARGS]`` to ``simpler_scale.bench.bench_NAME.main(ARGS)``.
+
+The ``bench_`` prefix (as pytest's ``test_``) keeps a benchmark's module from sharing a name with the module it
+measures (``bench_decoding`` measures ``core.decoding``).
 
 Benchmarks measure side by side in one run and print ratios; they are not tests."""
 
@@ -13,17 +16,19 @@ from pathlib import Path
 import simpler_scale.bench as package
 
 HELP_FLAGS = ("-h", "--help")
+PREFIX = "bench_"
 
 
 def benchmarks() -> dict[str, str]:
     """Benchmark name → the first line of its module docstring."""
-    names = sorted(m.name for m in pkgutil.iter_modules(package.__path__) if not m.name.startswith("_"))
+    names = sorted(m.name.removeprefix(PREFIX) for m in pkgutil.iter_modules(package.__path__)
+                   if m.name.startswith(PREFIX))
     return {name: _summary(name) for name in names}
 
 
 def _summary(name: str) -> str:
     """The docstring's first line, read from the source: listing must not import every benchmark's dependencies."""
-    doc = ast.get_docstring(ast.parse((Path(package.__path__[0]) / f"{name}.py").read_text(encoding="utf-8")))
+    doc = ast.get_docstring(ast.parse((Path(package.__path__[0]) / f"{PREFIX}{name}.py").read_text(encoding="utf-8")))
     first_paragraph = " ".join(doc.split("\n\n")[0].split()) if doc else ""
     return first_paragraph.split(". ")[0].removesuffix(".")
 
@@ -44,7 +49,7 @@ def main(argv: list[str] | None = None) -> int:
     if argv[0] not in names:
         print(f"error: unknown benchmark {argv[0]!r}; choose from {', '.join(names)}", file=sys.stderr)
         return 2
-    return importlib.import_module(f"{package.__name__}.{argv[0]}").main(argv[1:]) or 0
+    return importlib.import_module(f"{package.__name__}.{PREFIX}{argv[0]}").main(argv[1:]) or 0
 
 
 if __name__ == "__main__":

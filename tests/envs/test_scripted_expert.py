@@ -1,5 +1,5 @@
 """The privileged scripted expert: its Policy surface, its grasp geometry, and real episodes it solves in each task
-(the full 4 × 24 figure is a benchmark: python -m simpler_scale.bench.bridge_envs --expert)."""
+(the full 4 × 24 figure is a benchmark: python -m simpler_scale.bench.bench_bridge_envs --expert)."""
 
 from __future__ import annotations
 

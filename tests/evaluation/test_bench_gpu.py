@@ -9,17 +9,17 @@ import sys
 
 import torch
 
-from simpler_scale.bench import gpu
+from simpler_scale.bench import bench_gpu
 from simpler_scale.bench.__main__ import benchmarks
 
 
 def test_without_cuda_it_lists_the_checks_and_exits_0(monkeypatch, tmp_path, capsys):
     monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
-    assert gpu.main(["--out", str(tmp_path / "out"), "--budget", "ray=5"]) == 0
+    assert bench_gpu.main(["--out", str(tmp_path / "out"), "--budget", "ray=5"]) == 0
     printed = capsys.readouterr().out
-    assert all(name in printed for name in gpu.CHECKS) and "budget    5 s" in printed
+    assert all(name in printed for name in bench_gpu.CHECKS) and "budget    5 s" in printed
     assert not (tmp_path / "out").exists()
-    assert sum(budget for _, budget in gpu.CHECKS.values()) <= 8 * 60
+    assert sum(budget for _, budget in bench_gpu.CHECKS.values()) <= 8 * 60
     assert "gpu" in benchmarks()
 
 
@@ -32,14 +32,14 @@ def test_the_command_line_without_cuda(tmp_path):
 
 
 def test_bad_arguments_exit_2(tmp_path, capsys):
-    assert gpu.main(["--out", str(tmp_path), "--only", "nope"]) == 2
+    assert bench_gpu.main(["--out", str(tmp_path), "--only", "nope"]) == 2
     assert "unknown check(s) nope" in capsys.readouterr().err
 
 
 def test_an_overrun_and_a_failure_are_reported_and_the_next_check_runs(tmp_path):
     sleeper = [sys.executable, "-c", "import time; time.sleep(30)"]
     crasher = [sys.executable, "-c", "raise RuntimeError('CUDA error: out of memory')"]
-    rows = [gpu.run_one("ray", tmp_path, 1, sleeper), gpu.run_one("policies", tmp_path, 30, crasher)]
+    rows = [bench_gpu.run_one("ray", tmp_path, 1, sleeper), bench_gpu.run_one("policies", tmp_path, 30, crasher)]
     assert [row["status"] for row in rows] == ["overran", "failed"]
     assert "budget of 1 s" in rows[0]["error"] and "CUDA error: out of memory" in rows[1]["error"]
     assert rows[0]["seconds"] < 20
@@ -48,18 +48,18 @@ def test_an_overrun_and_a_failure_are_reported_and_the_next_check_runs(tmp_path)
 def test_a_check_subprocess_hands_back_its_figures(tmp_path, monkeypatch):
     result = tmp_path / "result.json"
     script = f"import json; open({str(result)!r}, 'w').write(json.dumps({{'figure': 1.5}}))"
-    row = gpu.run_one("preflight", tmp_path, 60, [sys.executable, "-c", script])
+    row = bench_gpu.run_one("preflight", tmp_path, 60, [sys.executable, "-c", script])
     assert row["status"] == "failed"  # the runner reads its own scratch file, not this one: nothing claimed ok
-    monkeypatch.setitem(gpu.CHECKS, "preflight", (lambda out: {"figure": 1.5}, 30))
-    assert gpu.main(["--out", str(tmp_path / "o"), "--only", "preflight", "--result", str(result)]) == 0
+    monkeypatch.setitem(bench_gpu.CHECKS, "preflight", (lambda out: {"figure": 1.5}, 30))
+    assert bench_gpu.main(["--out", str(tmp_path / "o"), "--only", "preflight", "--result", str(result)]) == 0
     assert json.loads(result.read_text()) == {"figure": 1.5}
 
 
 def test_the_report_files(tmp_path):
     rows = [{"name": "preflight", "status": "ok", "error": None, "figures": {"device": "H100"}, "seconds": 1.0},
             {"name": "ray", "status": "failed", "error": "a | b", "figures": {}, "seconds": 2.0}]
-    gpu.write_report(tmp_path, {"torch cuda": "13.0"}, rows)
-    assert json.loads((tmp_path / gpu.RESULT_JSON).read_text())["checks"] == rows
-    markdown = (tmp_path / gpu.RESULT_MARKDOWN).read_text()
+    bench_gpu.write_report(tmp_path, {"torch cuda": "13.0"}, rows)
+    assert json.loads((tmp_path / bench_gpu.RESULT_JSON).read_text())["checks"] == rows
+    markdown = (tmp_path / bench_gpu.RESULT_MARKDOWN).read_text()
     assert "- torch cuda: 13.0" in markdown and "| preflight | ok | 1.0 |" in markdown and "| ray | failed |" in markdown
     assert "a / b" in markdown  # a pipe in an error does not break the table

@@ -81,12 +81,12 @@ def test_shipped_sweep_files_are_valid():
     smoke = grid.load_sweep(REPO / "configs" / "sweeps" / "smoke.yaml")
     assert smoke.tasks == ["carrot"] and smoke.episodes == "0:2"
     assert all(r.checkpoint == "tiny" and r.methods == ["greedy", "scale"] for r in smoke.runs)
-    carrot = grid.load_sweep(REPO / "configs" / "sweeps" / "reference-carrot.yaml")
+    carrot = grid.load_sweep(REPO / "configs" / "sweeps" / "imitation-carrot.yaml")
     assert (carrot.tasks, carrot.episodes, carrot.seeds) == (["carrot"], "0:24", [0, 1, 2])
-    assert [(r.policy, r.checkpoint, r.methods) for r in carrot.runs] == [("spatialvla", "reference-carrot", [
+    assert [(r.policy, r.checkpoint, r.methods) for r in carrot.runs] == [("spatialvla", "imitation-carrot", [
         "greedy", "sampling", "topk", "topp", "scale", "scale-decoding", "scale-visual"])]
     reference = grid.load_sweep(REPO / "configs" / "sweeps" / "reference.yaml")
-    assert [r.checkpoint for r in reference.runs] == ["reference", "reference-zero-shot", "reference-fine-tuned"]
+    assert [r.checkpoint for r in reference.runs] == ["reference", "imitation-zero-shot", "imitation-fine-tuned"]
 
 
 def plan(tmp_path: Path, data: dict) -> list[grid.PlannedRun]:

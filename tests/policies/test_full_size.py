@@ -18,7 +18,7 @@ from policies.random_weights import META, materialise, parameter_count, paramete
 from policies.spatialvla.configuration import read_config
 from policies.spatialvla.full import published_parameter_count
 from policies.spatialvla.processing import ACTION_TOKEN, IMAGE_TOKEN
-from simpler_scale.bench import decoding
+from simpler_scale.bench import bench_decoding
 from tests.conftest import shared_path
 
 
@@ -144,10 +144,10 @@ def test_materialise_is_deterministic_per_seed():
 
 @pytest.mark.parametrize("policy", ["spatialvla", "pi0fast"])
 def test_decoding_benchmark_saves_every_variant_side_by_side(tmp_path, policy):
-    assert decoding.main(["--policy", policy, "--steps", "2", "--warmup", "0", "--best-of", "1,4", "--save",
+    assert bench_decoding.main(["--policy", policy, "--steps", "2", "--warmup", "0", "--best-of", "1,4", "--save",
                           "--out", str(tmp_path)]) == 0
     record = json.loads((tmp_path / f"decoding-{policy}-tiny-cpu-float32.json").read_text())
-    assert set(record["variants"]) == {"plain", *decoding.METHODS, "best-of-1", "best-of-4"}
+    assert set(record["variants"]) == {"plain", *bench_decoding.METHODS, "best-of-1", "best-of-4"}
     assert {"platform", "processor", "cpus", "load_average", "torch"} <= set(record["machine"])
     assert record["threads"] == 1 and record["device"] == "cpu" and record["checkpoint"] == "tiny"
     variants = record["variants"]
@@ -167,6 +167,6 @@ def test_decoding_benchmark_saves_every_variant_side_by_side(tmp_path, policy):
                                        ["--policy", "pi0fast", "--best-of", "2,x"]])
 def test_decoding_benchmark_refuses_bad_arguments_with_exit_code_2(arguments, capsys):
     with pytest.raises(SystemExit) as exit_info:
-        decoding.main(arguments)
+        bench_decoding.main(arguments)
     assert exit_info.value.code == 2
     assert "error:" in capsys.readouterr().err

@@ -19,7 +19,7 @@ from safetensors.torch import load_file
 from policies.spatialvla.loading import REFERENCE_FOLDER, load
 from policies.spatialvla.processing import ActionStatistics
 from policies.spatialvla.tiny import gaussian_bin_policy
-from simpler_scale.reference.dataset import (
+from simpler_scale.imitation.dataset import (
     SHARDS,
     DatasetError,
     Frames,
@@ -29,7 +29,7 @@ from simpler_scale.reference.dataset import (
     read_folders,
     read_frames,
 )
-from simpler_scale.reference.training import (
+from simpler_scale.imitation.training import (
     LOG,
     MODEL_SIZES,
     STATE,
@@ -47,7 +47,7 @@ from simpler_scale.reference.training import (
     trim_log,
 )
 from simpler_scale.train import main as train_main
-from tests.reference.conftest import refusal
+from tests.imitation.conftest import refusal
 
 pytestmark = pytest.mark.sim
 
@@ -255,10 +255,10 @@ def test_the_command_fine_tunes_a_shipped_checkpoint_by_name_and_keeps_its_token
                                                                                        monkeypatch):
     monkeypatch.chdir(tmp_path)  # a bare name, with no folder of that name where the command runs
     out = tmp_path / "fine-tuned"
-    code = train_main(["--init", "reference-carrot", "--data", str(demo_folder), "--out", str(out), "--steps", "1",
+    code = train_main(["--init", "imitation-carrot", "--data", str(demo_folder), "--out", str(out), "--steps", "1",
                        "--batch-size", "4", "--no-progress"])
     assert code == 0, capsys.readouterr().err
-    shipped = REFERENCE_FOLDER / "reference-carrot"
+    shipped = REFERENCE_FOLDER / "imitation-carrot"
     assert json.loads((out / "processor_config.json").read_text()) == json.loads(
         (shipped / "processor_config.json").read_text())
     assert json.loads((out / STATE / "state.json").read_text())["settings"]["init"] == str(shipped)

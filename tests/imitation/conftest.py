@@ -6,7 +6,7 @@ from collections.abc import Callable
 
 import pytest
 
-from simpler_scale.reference.demos import DemoSettings, generate
+from simpler_scale.imitation.demos import DemoSettings, generate
 from tests.conftest import shared_path
 
 SETTINGS = DemoSettings(tasks=("carrot",), episodes=1, noise=0.4, noise_share=0.3, image_size=112, seed=0)

@@ -1,8 +1,8 @@
 """Benchmark of the four Bridge envs: make/reset time, steps/s with rendering and where a step's time goes; with
 ``--expert``, the scripted expert's final-step success over N episodes per task.
 
-    python -m simpler_scale.bench.bridge_envs [--tasks spoon,carrot] [--sim-backend cpu] [--render-backend cpu]
-    python -m simpler_scale.bench.bridge_envs --expert [--episodes 0:24|all] [--seed 0]
+    python -m simpler_scale.bench.bench_bridge_envs [--tasks spoon,carrot] [--sim-backend cpu] [--render-backend cpu]
+    python -m simpler_scale.bench.bench_bridge_envs --expert [--episodes 0:24|all] [--seed 0]
 
 The step split times ManiSkill's internals on the live env: physics is ``scene.step`` (100 substeps at 500 Hz per
 5 Hz control step), rendering is ``_get_obs_sensor_data`` (render + read-back + green screen); the rest is split

@@ -11,7 +11,7 @@ import pytest
 
 from envs.layouts import Layout
 from simpler_scale.demos import main as demos_main
-from simpler_scale.reference.dataset import (
+from simpler_scale.imitation.dataset import (
     META_FILE,
     STATISTICS_FILE,
     DatasetError,
@@ -19,8 +19,8 @@ from simpler_scale.reference.dataset import (
     read_layouts,
     shard_path,
 )
-from simpler_scale.reference.demos import DemoSettings, check_resumable, driver_policy, pending, play_demo
-from tests.reference.conftest import SETTINGS, refusal
+from simpler_scale.imitation.demos import DemoSettings, check_resumable, driver_policy, pending, play_demo
+from tests.imitation.conftest import SETTINGS, refusal
 
 pytestmark = pytest.mark.sim
 
@@ -107,7 +107,7 @@ class RecordedDriver:
     """The shipped reference checkpoint as the driver, its every action kept to compare with the rows."""
 
     def __init__(self):
-        self.policy, self.actions = driver_policy("reference-carrot"), []
+        self.policy, self.actions = driver_policy("imitation-carrot"), []
 
     def reset(self):
         self.policy.reset()
@@ -119,7 +119,7 @@ class RecordedDriver:
 
 
 def test_a_driver_acts_first_and_the_expert_labels_its_states_then_takes_over(bridge_envs, demo_folder):
-    settings = DemoSettings(**{**SETTINGS.__dict__, "seed": 1, "driver": "reference-carrot", "driver_steps": 12})
+    settings = DemoSettings(**{**SETTINGS.__dict__, "seed": 1, "driver": "imitation-carrot", "driver_steps": 12})
     driver = RecordedDriver()
     rows = play_demo(bridge_envs["carrot"], "carrot", 0, settings, driver)
     assert rows is not None  # the expert recovered from where the policy left the arm

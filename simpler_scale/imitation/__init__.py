@@ -1,4 +1,4 @@
-"""The reference VLA: a small SpatialVLA cloned from the scripted expert, so success rates exist offline.
+"""Imitation learning: a small SpatialVLA cloned from the scripted expert, so success rates exist offline.
 
 ``demos`` plays noisy expert demonstrations on held-out layouts into a ``dataset`` folder; ``training`` fits the
 SpatialVLA architecture to it with the real action tokenisation and writes an official-layout checkpoint. Of the

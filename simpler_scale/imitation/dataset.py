@@ -29,7 +29,7 @@ import pyarrow.parquet as pq
 
 from simpler_scale.results.folder import write_atomically
 
-FORMAT = "simpler_scale demonstrations v2 (see simpler_scale/reference/dataset.py)"
+FORMAT = "simpler_scale demonstrations v2 (see simpler_scale/imitation/dataset.py)"
 """meta.json's ``format``: v2 added the ``scene`` column; a v1 folder is refused with a hint to remake it."""
 META_FILE = "meta.json"
 STATISTICS_FILE = "statistics.json"

@@ -141,7 +141,7 @@ def encoding_times(frame: np.ndarray, repeats: int = 30) -> dict[str, float]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m simpler_scale.bench.recording", description=__doc__.split("\n")[0])
+    parser = argparse.ArgumentParser(prog="python -m simpler_scale.bench.bench_recording", description=__doc__.split("\n")[0])
     parser.add_argument("--steps", type=int, default=60, help="steps per episode (default 60, the Bridge limit)")
     parser.add_argument("--episodes", type=int, default=3, help="timed episodes after one warm-up (default 3)")
     parser.add_argument("--model-every", type=int, default=1, help="a model call every K steps (default 1)")

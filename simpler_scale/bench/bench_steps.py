@@ -19,7 +19,7 @@ import time
 
 import numpy as np
 
-from simpler_scale.bench.recording import env_stepper, step_trace
+from simpler_scale.bench.bench_recording import env_stepper, step_trace
 from simpler_scale.core.traces import StepRecord
 from simpler_scale.results.steps import StepsStore
 

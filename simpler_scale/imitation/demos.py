@@ -35,7 +35,7 @@ from policies.bridge_io import from_env_action
 from policies.scripted.expert import ExpertConfig, ScriptedExpert
 from policies.spatialvla import SpatialVLAPolicy
 from policies.spatialvla import load as load_spatialvla
-from simpler_scale.reference.dataset import (
+from simpler_scale.imitation.dataset import (
     FORMAT,
     META_FILE,
     STATISTICS_FILE,

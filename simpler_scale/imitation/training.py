@@ -54,7 +54,7 @@ from policies.spatialvla.tiny import (
     tiny_config_dict,
     tiny_tokenizer,
 )
-from simpler_scale.reference.dataset import DatasetError, Frames, action_statistics, read_folders
+from simpler_scale.imitation.dataset import DatasetError, Frames, action_statistics, read_folders
 from simpler_scale.results.folder import write_atomically
 
 STATE = "train_state"

@@ -1,5 +1,5 @@
 """The shipped reference checkpoints: they load by name with their recipe, and ``reference`` still plays the README's
-job exactly as it did when its results were measured, and ``reference-carrot`` still solves the episode it solved
+job exactly as it did when its results were measured, and ``imitation-carrot`` still solves the episode it solved
 (regression guards on the port and the checkpoints)."""
 
 from __future__ import annotations
@@ -16,8 +16,8 @@ MEASURED = [(0, False, 3.5144652966823835), (1, False, 3.6097405448348994)]
 (B = 2; a row never depends on the batch size)."""
 
 SOLVED_CARROT_EPISODE = 10
-"""A carrot episode ``reference-carrot`` solved with greedy decoding in every measured run (items 7, 9 and 10 of
-policies/spatialvla/reference/README.md)."""
+"""A carrot episode ``imitation-carrot`` solved with greedy decoding in every measured run (items 7, 9 and 10 of
+docs/imitation/record.md)."""
 
 
 @pytest.mark.parametrize("name", REFERENCE_CHECKPOINTS)
@@ -43,7 +43,7 @@ def test_reference_carrot_solves_a_fixed_episode_greedily(tmp_path):
     from simpler_scale.run import main
 
     episodes = f"{SOLVED_CARROT_EPISODE}:{SOLVED_CARROT_EPISODE + 1}"
-    code = main(["--policy", "spatialvla", "--checkpoint", "reference-carrot", "--method", "greedy",
+    code = main(["--policy", "spatialvla", "--checkpoint", "imitation-carrot", "--method", "greedy",
                  "--tasks", "carrot", "--episodes", episodes, "--out", str(tmp_path / "run"), "--no-progress"])
     assert code == 0
     row = pd.read_parquet(tmp_path / "run" / "episodes.parquet").iloc[0]

@@ -37,7 +37,7 @@ import numpy as np
 import torch
 
 import policies
-from simpler_scale.bench import decoding as decoding_bench
+from simpler_scale.bench import bench_decoding as decoding_bench
 from simpler_scale.core.methods import method_names
 from simpler_scale.core.types import Observation
 from simpler_scale.evaluation.config import build_run_method, resolve
@@ -195,7 +195,7 @@ def run_one(name: str, out: Path, budget: float, command: list[str] | None = Non
     """Runs check ``name`` in a subprocess limited to ``budget`` seconds; its row (status ok / failed / overran)."""
     with tempfile.TemporaryDirectory() as scratch:
         result = Path(scratch) / "result.json"
-        command = command or [sys.executable, "-m", "simpler_scale.bench.gpu", "--only", name, "--out", str(out),
+        command = command or [sys.executable, "-m", "simpler_scale.bench.bench_gpu", "--only", name, "--out", str(out),
                               "--result", str(result)]
         started = time.perf_counter()
         try:
