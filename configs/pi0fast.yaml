@@ -4,7 +4,6 @@ policy: pi0fast
 # LeRobot pi0_fast folder, an openpi checkpoint (e.g. HaomingSong/openpi0-fast-bridge-fft; needs .[openpi]), the
 # folder `python -m simpler_scale.convert openpi` made of one, a hub id, or --checkpoint tiny.
 checkpoint: null
-checkpoint_aliases: {}
 # Passed to policies.pi0fast.load (e.g. chunk execution). For an openpi checkpoint:
 #   openpi_preset: bridge                   # its policy I/O (policies/pi0fast/presets.py); bridge is the default
 #   text_tokenizer: PATH|HUB_ID             # the PaliGemma text tokenizer (default google/paligemma-3b-pt-224)
@@ -16,11 +15,8 @@ decoding:
   # SCALE samples the first 5 FAST tokens (the low-frequency DCT coefficients), the rest stay greedy.
   # The EMA updates once per model call, i.e. once per executed chunk.
   sampled_positions: 5
-  eps: 1.0e-12
 
-# SCALE: T0 > 0, 0 <= alpha <= 1, kappa >= 1, sensitivity >= 0.
+# SCALE: the paper's pi0-FAST EMA weight; T0, kappa, sensitivity and eps are the core's defaults
+# (configs/defaults.yaml says where they are written).
 scale:
-  T0: 0.3
   alpha: 0.66
-  kappa: 2.0
-  sensitivity: 0.3

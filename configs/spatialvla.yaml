@@ -12,11 +12,6 @@ decoding:
   # A SpatialVLA call generates 4 steps x [translation, rotation, gripper]; the sampling methods draw the
   # first 3 tokens (the step executed now), the other 9 stay greedy; u_t is the mean over those 3.
   sampled_positions: 3
-  eps: 1.0e-12
 
-# SCALE: T0 > 0, 0 <= alpha <= 1, kappa >= 1, sensitivity >= 0.
-scale:
-  T0: 0.3
-  alpha: 0.8
-  kappa: 2.0
-  sensitivity: 0.3
+# SCALE's hyper-parameters (T0, alpha, kappa, sensitivity) and eps are the core's defaults, the paper's values for
+# SpatialVLA (configs/defaults.yaml says where they are written).

@@ -20,6 +20,8 @@ from dataclasses import dataclass
 from functools import cache
 from pathlib import Path
 
+from simpler_scale.core.errors import UserError
+
 REPO_ROOT = Path(__file__).resolve().parents[1]
 DOWNLOAD_IDS = ("bridge_v2_real2sim", "widowx250s")
 
@@ -49,7 +51,7 @@ STAND_IN_STAGES = {
 FINGERPRINT_LENGTH = 16
 
 
-class AssetsNotFoundError(FileNotFoundError):
+class AssetsNotFoundError(UserError, FileNotFoundError):
     """The Bridge assets are in none of the places we look, and could not be downloaded."""
 
 

@@ -24,6 +24,7 @@ from envs.bridge import BridgeEnv, StepInfo, make_env
 from envs.frames import axis_angle_to_controller_euler
 from envs.gpu_sim import fixed_settle, on_target, world_half_extents
 from envs.tasks import Task, get_task
+from simpler_scale.core.errors import RunFailure
 from simpler_scale.core.types import Observation
 
 
@@ -71,7 +72,7 @@ renderer per worker that spreads over all of them made B = 4 on 2 cores no faste
 4 workers 61.7 vs 24.7 ms per episode-step). A variable the user set is left alone."""
 
 
-class EnvWorkerError(RuntimeError):
+class EnvWorkerError(RunFailure, RuntimeError):
     """A worker process failed or died; the message names the episode it was playing."""
 
 

@@ -6,7 +6,7 @@
   ManiSkill's *signed* ``R·s`` (not an axis-aligned box), exactly what the CPU sim's one env computes for itself.
 - Its reset settles 0.5 s and then 6 s more when the velocity norm of the *whole batch* exceeds a threshold, so a
   start state depends on the batch mates and on B. ``fixed_settle`` makes every GPU-sim reset settle 0.5 + 6 s,
-  whatever the batch (see the README: GPU-sim rows are another benchmark anyway).
+  whatever the batch (see docs/evaluating.md, "On a GPU": GPU-sim rows are another benchmark anyway).
 
 Pure torch: nothing here imports ManiSkill, so it is tested on CPU tensors.
 """

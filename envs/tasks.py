@@ -7,8 +7,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass, replace
 
+from simpler_scale.core.errors import UserError
 
-class UnknownTaskError(ValueError):
+
+class TaskSelectionError(UserError, ValueError):
+    """A task or episode list that cannot be read, selects nothing, or names a task or an episode twice."""
+
+
+class UnknownTaskError(TaskSelectionError):
     """A task name that is neither a short name nor an env id of ``TASKS``."""
 
 
@@ -74,11 +80,12 @@ def parse_tasks(value: str | list[str]) -> list[str]:
     if names == ["all"]:
         return list(TASKS)
     if not names:
-        raise ValueError(f"names no task; use short names or env ids ({', '.join(TASKS)}) or 'all'")
-    short = [get_task(n).name for n in names]  # UnknownTaskError (a ValueError) lists the valid tasks
+        raise TaskSelectionError(f"names no task; use short names or env ids ({', '.join(TASKS)}) or 'all'")
+    short = [get_task(n).name for n in names]  # UnknownTaskError lists the valid tasks
     repeated = sorted({n for n in short if short.count(n) > 1})
     if repeated:
-        raise ValueError(f"names task {', '.join(repeated)} twice (short name and env id count as the same task)")
+        raise TaskSelectionError(f"names task {', '.join(repeated)} twice (short name and env id count as the same "
+                                 "task)")
     return short
 
 
@@ -100,13 +107,13 @@ def parse_episodes(text: str, task: Task) -> list[int]:
         else:
             episodes = [int(part) for part in text.split(",") if part.strip()]
     except ValueError:
-        raise ValueError(f"bad episode list {text!r}; use 'start:stop', 'a,b,c' or 'all'") from None
+        raise TaskSelectionError(f"bad episode list {text!r}; use 'start:stop', 'a,b,c' or 'all'") from None
     if not episodes:
-        raise ValueError(f"episode list {text!r} selects no episodes")
+        raise TaskSelectionError(f"episode list {text!r} selects no episodes")
     out_of_range = [e for e in episodes if not 0 <= e < task.num_setups]
     if out_of_range:
-        raise ValueError(f"episode ids {out_of_range} are outside 0..{task.num_setups - 1} for task {task.name!r} "
-                         f"({task.num_setups} setups)")
+        raise TaskSelectionError(f"episode ids {out_of_range} are outside 0..{task.num_setups - 1} for task "
+                                 f"{task.name!r} ({task.num_setups} setups)")
     if len(set(episodes)) != len(episodes):
-        raise ValueError(f"episode list {text!r} repeats an id")
+        raise TaskSelectionError(f"episode list {text!r} repeats an id")
     return episodes

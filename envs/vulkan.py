@@ -10,11 +10,13 @@ import contextlib
 from collections.abc import Iterator
 from pathlib import Path
 
+from simpler_scale.core.errors import UserError
+
 _SAPIEN_RENDER_FAILURES = ("failed to find a rendering device", "errorincompatibledriver", "vk::createinstance",
                            "vulkan")
 
 
-class VulkanUnavailableError(RuntimeError):
+class VulkanUnavailableError(UserError, RuntimeError):
     """No usable Vulkan device for SAPIEN's renderer."""
 
 

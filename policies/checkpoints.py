@@ -18,6 +18,8 @@ import torch
 from huggingface_hub.errors import HfHubHTTPError
 from tokenizers import Tokenizer
 
+from simpler_scale.core.errors import UserError
+
 METADATA_FILES = ("*.json", "*.model", "**/*.json", "**/*.model")
 """The small files a Hub download fetches first, to validate before the weights: configs, index, tokenizers."""
 WEIGHT_FILES = ("*.safetensors", "**/*.safetensors")
@@ -33,7 +35,7 @@ DTYPES = {"float32": torch.float32, "bfloat16": torch.bfloat16, "float16": torch
 SAFETENSORS_MAX_HEADER = 100_000_000  # the format's own limit on the JSON header
 
 
-class CheckpointError(ValueError):
+class CheckpointError(UserError, ValueError):
     """A checkpoint that cannot be used as given; the message names the file and what was expected."""
 
 

@@ -1,38 +1,26 @@
 """Chunk-to-step execution, written once for every backbone that predicts action chunks.
 
-A backbone predicts a chunk of future actions per model call; a per-episode ``ChunkExecutor`` turns chunks into one
-action per control step and says when the next call is due. ``ChunkPolicyBase`` is the ``Policy`` episode side
-built on it: each control step asks which episodes need a chunk, makes one batched ``predict_chunks`` call for
-those, feeds their executors and takes every episode's next action.
+A backbone is a ``simpler_scale.core.policy.ChunkPredictor``: it predicts a chunk of future actions per model call.
+``ChunkBroker`` makes any predictor a ``Policy``: a per-episode ``ChunkExecutor`` (``ActionEnsembler``,
+``ActionQueue``: the backbone's ``new_executor``) turns chunks into one action per control step and says when the
+next call is due; each control step makes one batched ``predict_chunks`` call for the episodes that need a chunk,
+feeds their executors, maps every episode's next action to the env's (``policies.bridge_io.to_env_action``) and
+returns it all as a ``StepOutput``.
 """
 
 from __future__ import annotations
 
-from abc import ABC, abstractmethod
 from collections import deque
 from collections.abc import Sequence
-from typing import Protocol
 
 import numpy as np
+from torch import nn
 
 from policies.bridge_io import to_env_action
 from simpler_scale.core.methods import DecodingMethod, Greedy
-from simpler_scale.core.policy import ChunkPrediction
+from simpler_scale.core.policy import ChunkPredictor, StepOutput
 from simpler_scale.core.traces import StepTrace
 from simpler_scale.core.types import Observation
-
-
-class ChunkExecutor(Protocol):
-    """One episode's chunk-to-step execution."""
-
-    def needs_chunk(self) -> bool:
-        """Whether this control step needs a fresh chunk (a model call) before ``next_action``."""
-
-    def add(self, chunk: np.ndarray) -> object:
-        """Takes a (T, D) chunk predicted at this control step (what it returns, if anything, is not used)."""
-
-    def next_action(self) -> np.ndarray:
-        """The (D,) action of this control step."""
 
 
 class ActionEnsembler:
@@ -103,69 +91,59 @@ class ActionQueue:
         return self._queue.popleft()
 
 
-class ChunkPolicyBase(ABC):
-    """A ``ChunkPolicy``'s episode side, written once: a subclass gives ``_predict_chunks`` (its model call),
-    ``new_executor`` (its backbone's chunk execution) and ``token_loop``; chunks are Bridge actions, mapped to the
-    env's by ``to_env_action``."""
+class ChunkBroker:
+    """A ``ChunkPredictor`` played as a ``Policy``: B episodes side by side, each with its own chunk executor."""
 
-    @abstractmethod
-    def _predict_chunks(self, observations: Sequence[Observation], methods: Sequence[DecodingMethod]
-                        ) -> ChunkPrediction:
-        """The backbone's batched model call: chunks, traces and decode failures, one per observation."""
-
-    @abstractmethod
-    def new_executor(self) -> ChunkExecutor:
-        """A fresh episode's chunk execution, as the backbone's evaluators run it."""
-
-    def reset(self, episodes: int = 1) -> None:
-        """Starts ``episodes`` episodes played side by side (fresh executors, greedy defaults, no traces)."""
-        self.executors = [self.new_executor() for _ in range(episodes)]
-        self.greedy = [Greedy() for _ in range(episodes)]
-        self.last_traces: list[StepTrace | None] = [None] * episodes
-        self.decode_failures = [0] * episodes
+    def __init__(self, predictor: ChunkPredictor):
+        self.predictor = predictor
+        self.reset()
 
     @property
-    def last_trace(self) -> StepTrace | None:
-        """The first episode's latest decision (the whole story when one episode is played)."""
-        return self.last_traces[0]
+    def name(self) -> str:
+        return self.predictor.name
+
+    @property
+    def checkpoint(self) -> str:
+        return self.predictor.checkpoint
+
+    def vision_attention_modules(self) -> list[nn.Module]:
+        return self.predictor.vision_attention_modules()
+
+    def reset(self, episodes: int = 1) -> None:
+        """Starts ``episodes`` episodes played side by side (fresh executors, fresh greedy defaults)."""
+        self._executors = [self.predictor.new_executor() for _ in range(episodes)]
+        self._greedy = [Greedy() for _ in range(episodes)]
 
     def act_batch(self, observations: Sequence[Observation], methods: Sequence[DecodingMethod] | None = None
-                  ) -> np.ndarray:
-        """The (B, 7) env actions of the B episodes started by ``reset(B)``; the model runs, in one batched call, for
-        the episodes whose executor needs a chunk (``last_traces`` is None for the others)."""
-        if len(observations) != len(self.executors):
-            raise ValueError(f"{len(observations)} observations for {len(self.executors)} episodes; call "
+                  ) -> StepOutput:
+        """The B episodes' env actions of this control step; the model runs, in one batched call, for the episodes
+        whose executor needs a chunk (the others' trace is None and their ``decode_failed`` False)."""
+        if len(observations) != len(self._executors):
+            raise ValueError(f"{len(observations)} observations for {len(self._executors)} episodes; call "
                              f"reset({len(observations)}) first")
-        methods = _one_method_each(observations, self.greedy if methods is None else methods)
-        calling = [b for b, executor in enumerate(self.executors) if executor.needs_chunk()]
+        methods = methods_for(observations, self._greedy if methods is None else methods)
+        calling = [b for b, executor in enumerate(self._executors) if executor.needs_chunk()]
         traces: list[StepTrace | None] = [None] * len(observations)
+        failed = [False] * len(observations)
         if calling:
-            prediction = self.predict_chunks([observations[b] for b in calling], [methods[b] for b in calling])
-            for b, chunk, trace, failed in zip(calling, prediction.chunks, prediction.traces,
-                                               prediction.decode_failed, strict=True):
-                self.executors[b].add(chunk)
-                traces[b] = trace
-                self.decode_failures[b] += failed
-        self.last_traces = traces
-        return np.stack([to_env_action(executor.next_action()) for executor in self.executors])
-
-    def act(self, observation: Observation, method: DecodingMethod | None = None) -> np.ndarray:
-        """The 7-D env action of the one episode started by ``reset()``."""
-        return self.act_batch([observation], None if method is None else [method])[0]
-
-    def predict_chunks(self, observations: Sequence[Observation],
-                       methods: Sequence[DecodingMethod] | None = None) -> ChunkPrediction:
-        """One batched model call on B observations, before chunk execution and the env mapping; greedy (a fresh
-        method per observation) unless ``methods`` are given. Sets ``last_traces`` to the call's B traces."""
-        if not observations:
-            raise ValueError("predict_chunks needs at least one observation")
-        methods = _one_method_each(observations, [Greedy() for _ in observations] if methods is None else methods)
-        prediction = self._predict_chunks(observations, methods)
-        self.last_traces = list(prediction.traces)
-        return prediction
+            prediction = self.predictor.predict_chunks([observations[b] for b in calling],
+                                                       [methods[b] for b in calling])
+            for b, chunk, trace, chunk_failed in zip(calling, prediction.chunks, prediction.traces,
+                                                     prediction.decode_failed, strict=True):
+                self._executors[b].add(chunk)
+                traces[b], failed[b] = trace, bool(chunk_failed)
+        actions = np.stack([to_env_action(executor.next_action()) for executor in self._executors])
+        return StepOutput(actions, traces, failed)
 
 
-def _one_method_each(observations: Sequence[Observation], methods: Sequence[DecodingMethod]) -> list[DecodingMethod]:
+def methods_for(observations: Sequence[Observation], methods: Sequence[DecodingMethod] | None
+                ) -> list[DecodingMethod]:
+    """One decoding method per observation: ``methods`` checked, or a fresh greedy one each when None (what a
+    backbone's ``predict_chunks`` starts with)."""
+    if not observations:
+        raise ValueError("predict_chunks needs at least one observation")
+    if methods is None:
+        return [Greedy() for _ in observations]
     if len(methods) != len(observations):
         raise ValueError(f"one decoding method per observation: got {len(methods)} for {len(observations)}")
     return list(methods)

@@ -50,11 +50,6 @@ def parameters_on_meta() -> Iterator[None]:
         nn.Module.register_parameter = register
 
 
-def parameter_count(model: nn.Module) -> int:
-    """Distinct parameters (a tied tensor counts once); works on the meta device."""
-    return sum(parameter.numel() for parameter in model.parameters())
-
-
 @torch.no_grad()
 def materialise(model: nn.Module, device: torch.device | str, dtype: torch.dtype, seed: int = 0) -> nn.Module:
     """Replaces every meta parameter by a filled tensor in ``dtype`` on ``device`` (tied ones stay tied), then

@@ -1,5 +1,5 @@
 """Does LeRobot 0.6 load what ``simpler_scale.convert openpi`` writes? LeRobot hard-codes PaliGemma-3B's sizes, so the
-check needs a full-size conversion; this makes one without a download and loads it with LeRobot (README, π0-FAST,
+check needs a full-size conversion; this makes one without a download and loads it with LeRobot (docs/checkpoints.md,
 "Checked with LeRobot"). Two steps, two interpreters (LeRobot is not a dependency of this project):
 
     PYTHONPATH=$PWD .venv/bin/python scripts/lerobot_check.py openpi-tree /tmp/openpi-full   # 5.7 GB, random bf16
@@ -33,8 +33,7 @@ def write_openpi_tree(out: Path, seed: int = 0) -> None:
 
     from policies.pi0fast.configuration import PALIGEMMA_VOCAB, TEXT_VARIANTS, VISION_VARIANTS
     from policies.pi0fast.full import stand_in_fast_tokenizer, stand_in_text_tokenizer
-    from policies.pi0fast.openpi import IMG, expected_shapes
-    from tests.policies.openpi_trees import write_params
+    from policies.pi0fast.openpi import IMG, expected_shapes, write_params
 
     rng = np.random.default_rng(seed)
     shapes = expected_shapes(TEXT_VARIANTS["gemma_2b"], VISION_VARIANTS["siglip_so400m"], PALIGEMMA_VOCAB)

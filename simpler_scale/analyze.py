@@ -9,23 +9,26 @@ for successful vs failed episodes; and, with several runs, one comparison row pe
 
 Writes ``analysis.md``, ``analysis.csv`` (the tables stacked in long form under a ``section`` column) and
 ``success_by_pmax.png``, ``auroc.png``, ``uncertainty_over_time.png`` to ``--out`` (default: an ``analysis`` folder in
-the first run); prints the key numbers and where the files went. Exit code 2 with one message for a folder that is
-not a finished run, a run without ``steps.parquet``, or an output folder that cannot be written.
+the first run); prints the key numbers and where the files went. Exit code 2 with one line ``error: ...`` for a bad
+flag, a folder that is not a finished run, a run without ``steps.parquet``, or an output folder that cannot be
+written; the other codes as every command's (``simpler_scale.evaluation.exits``).
 """
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
 from simpler_scale.analysis.calibration import FIGURES, analyze, key_numbers
-from simpler_scale.analysis.runs import AnalysisError
-from simpler_scale.evaluation.exits import EXIT_DONE, EXIT_USAGE, error_line
+from simpler_scale.evaluation.exits import EXIT_DONE, ArgumentParser, UsageError, run_command
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m simpler_scale.analyze", description=__doc__.split("\n")[0])
+    return run_command(lambda: _analyze(argv))
+
+
+def _analyze(argv: list[str] | None) -> int:
+    parser = ArgumentParser(prog="python -m simpler_scale.analyze", description=__doc__.split("\n")[0])
     parser.add_argument("run_dirs", nargs="+", type=Path, metavar="RUN", help="run folders (one method each)")
     parser.add_argument("--out", type=Path, default=None, help="output folder (default: RUN[0]/analysis)")
     parser.add_argument("--bootstrap", type=int, default=1000, metavar="N", help="bootstrap resamples (default 1000)")
@@ -35,13 +38,9 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     for name in ("bootstrap", "bins", "min_per_bin"):
         if getattr(args, name) < 1:
-            parser.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
-    try:
-        analysis = analyze(args.run_dirs, args.out, resamples=args.bootstrap, seed=args.seed,
-                           max_bins=args.bins, min_per_bin=args.min_per_bin)
-    except AnalysisError as error:
-        print(error_line(error), file=sys.stderr)
-        return EXIT_USAGE
+            raise UsageError(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
+    analysis = analyze(args.run_dirs, args.out, resamples=args.bootstrap, seed=args.seed,
+                       max_bins=args.bins, min_per_bin=args.min_per_bin)
     print(key_numbers(analysis))
     print(f"wrote analysis.md, analysis.csv, {', '.join(FIGURES)} to {analysis.out}")
     return EXIT_DONE

@@ -8,33 +8,31 @@ a run with no episode in common with the baseline, or runs covering different ta
 
 Writes ``compare.md`` (the tables), ``compare.csv`` (the differences) and ``compare.png`` (success rates per task
 with Wilson 95 % intervals, and the paired differences with their intervals) to ``--out`` (default: a ``compare``
-folder in the baseline run), and says on stderr where. Exit code 2 with a message for folders without results and for
-an ``--out`` that cannot be a folder (an existing file, a read-only parent).
+folder in the baseline run), and says on stderr where. Exit code 2 with one line ``error: ...`` for a bad flag, for
+folders without results and for an ``--out`` that cannot be a folder (an existing file, a read-only parent); the
+other codes as every command's (``simpler_scale.evaluation.exits``).
 """
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
 from simpler_scale.analysis.paired import COMPARE_FILES, compare
-from simpler_scale.analysis.runs import AnalysisError
-from simpler_scale.evaluation.exits import EXIT_DONE, EXIT_USAGE, error_line
-from simpler_scale.results.folder import FolderError
+from simpler_scale.evaluation.exits import EXIT_DONE, ArgumentParser, run_command
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m simpler_scale.compare", description=__doc__.split("\n")[0])
+    return run_command(lambda: _compare(argv))
+
+
+def _compare(argv: list[str] | None) -> int:
+    parser = ArgumentParser(prog="python -m simpler_scale.compare", description=__doc__.split("\n")[0])
     parser.add_argument("run_dirs", nargs="+", type=Path, metavar="RUN_DIR", help="run folders; the first is the "
                         "baseline")
     parser.add_argument("--out", type=Path, default=None, help="output folder (default: RUN_DIR[0]/compare)")
     args = parser.parse_args(argv)
-    try:
-        report = compare(args.run_dirs, args.out, warn=lambda message: print(f"warning: {message}", file=sys.stderr))
-    except (AnalysisError, FolderError) as error:
-        print(error_line(error), file=sys.stderr)
-        return EXIT_USAGE
+    report = compare(args.run_dirs, args.out, warn=lambda message: print(f"warning: {message}", file=sys.stderr))
     print(report)
     out = args.out if args.out is not None else args.run_dirs[0] / "compare"
     markdown, csv, png = (out / name for name in COMPARE_FILES)

@@ -5,23 +5,26 @@
 ``pi0_fast`` folder (``policies.pi0fast.conversion``) that ``--policy pi0fast --checkpoint OUT`` loads without the
 ``openpi`` extra. ``--preset`` names the policy I/O (``policies.pi0fast.presets``, default ``bridge``);
 ``--tokenizer`` the PaliGemma text tokenizer (default: the preset's, tokenizer files only from the Hub). Exit code 2
-with one line for a checkpoint that cannot be used.
+with one line ``error: ...`` for a bad flag, a checkpoint that cannot be used or an OUT that cannot be written; the
+other codes as every command's (``simpler_scale.evaluation.exits``).
 """
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
-from policies.checkpoints import CheckpointError
 from policies.pi0fast.conversion import convert_openpi
 from policies.pi0fast.presets import DEFAULT_PRESET, PRESETS
-from simpler_scale.evaluation.exits import EXIT_DONE, EXIT_USAGE, error_line
+from simpler_scale.evaluation.exits import EXIT_DONE, ArgumentParser, run_command
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m simpler_scale.convert", description=__doc__.split("\n")[0])
+    return run_command(lambda: _convert(argv))
+
+
+def _convert(argv: list[str] | None) -> int:
+    parser = ArgumentParser(prog="python -m simpler_scale.convert", description=__doc__.split("\n")[0])
     kinds = parser.add_subparsers(dest="kind", required=True)
     openpi = kinds.add_parser("openpi", help="an openpi (JAX/orbax) π0-FAST checkpoint → a LeRobot pi0_fast folder")
     openpi.add_argument("source", metavar="SRC", help="checkpoint folder, its step folder, or a Hub id")
@@ -29,11 +32,7 @@ def main(argv: list[str] | None = None) -> int:
     openpi.add_argument("--preset", default=DEFAULT_PRESET, choices=sorted(PRESETS), help="the policy I/O")
     openpi.add_argument("--tokenizer", default=None, metavar="PATH|HUB_ID", help="the PaliGemma text tokenizer")
     args = parser.parse_args(argv)
-    try:
-        out = convert_openpi(args.source, args.out, args.preset, args.tokenizer)
-    except (CheckpointError, OSError) as error:
-        print(error_line(error), file=sys.stderr)
-        return EXIT_USAGE
+    out = convert_openpi(args.source, args.out, args.preset, args.tokenizer)
     print(f"wrote {out}", file=sys.stderr)
     return EXIT_DONE
 

@@ -5,41 +5,50 @@
 The scripted expert on held-out layouts with translation noise, its corrective labels recorded
 (``simpler_scale.imitation.demos``; with ``--driver`` a checkpoint acts first and the expert labels where it leads);
 Parquet shards + statistics in DIR (``simpler_scale.imitation.dataset``). Rerun the same command to resume: finished
-shards are kept. Exit code 2 with one line for bad settings or a folder made with other settings; 130 on Ctrl-C, 143
-on SIGTERM (the shards written so far stay).
+shards are kept. Exit code 2 with one line ``error: ...`` for a bad flag or setting or a folder made with other
+settings; 130 on Ctrl-C, 143 on SIGTERM (the shards written so far stay); the other codes as every command's
+(``simpler_scale.evaluation.exits``).
 """
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
 from tqdm import tqdm
 
 from envs.tasks import parse_tasks
-from policies.checkpoints import CheckpointError
-from simpler_scale.evaluation.exits import EXIT_DONE, EXIT_USAGE, error_line, interrupted, signals_as_interruptions
+from policies.spatialvla.loading import shipped_folder
+from simpler_scale.evaluation.exits import EXIT_DONE, ArgumentParser, UsageError, run_command
 from simpler_scale.imitation.dataset import DatasetError
 from simpler_scale.imitation.demos import DemoSettings, check_resumable, driver_policy, generate, pending
-from simpler_scale.results.folder import FolderError, prepare_folder
+from simpler_scale.results.folder import prepare_folder
+
+KEPT = "the shards written so far are kept; rerun the command to resume"
+"""What an interrupted or failed ``demos`` keeps (``run_command``'s ``what_stays``)."""
 
 
 def checked_driver(checkpoint: str | None, image_size: int) -> str | None:
-    """The driver as the workers will load it (a folder resolved, so the settings name one checkpoint), after a
-    load here: a bad checkpoint ends the command before any env starts."""
+    """The driver as the workers will load it (a shipped name or a folder resolved to its folder, so the settings
+    name one checkpoint; a name wins over a same-named folder, as for ``--checkpoint``), after a load here: a bad
+    checkpoint ends the command before any env starts."""
     if checkpoint is None:
         return None
-    resolved = str(Path(checkpoint).resolve()) if Path(checkpoint).exists() else checkpoint
-    policy = driver_policy(resolved)
-    if policy.processor.image_size != image_size:
-        raise DatasetError(f"the driver {checkpoint} takes {policy.processor.image_size} px images, the "
-                           f"demonstrations store {image_size} px; pass --image-size {policy.processor.image_size}")
+    folder = shipped_folder(checkpoint) or Path(checkpoint)
+    resolved = str(folder.resolve()) if folder.exists() else checkpoint
+    processor = driver_policy(resolved).predictor.processor
+    if processor.image_size != image_size:
+        raise DatasetError(f"the driver {checkpoint} takes {processor.image_size} px images, the "
+                           f"demonstrations store {image_size} px; pass --image-size {processor.image_size}")
     return resolved
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m simpler_scale.demos", description=__doc__.split("\n")[0])
+    return run_command(lambda: _demos(argv), KEPT)
+
+
+def _demos(argv: list[str] | None) -> int:
+    parser = ArgumentParser(prog="python -m simpler_scale.demos", description=__doc__.split("\n")[0])
     parser.add_argument("--out", type=Path, required=True, help="the dataset folder (created, or resumed)")
     parser.add_argument("--tasks", default="all", help="spoon,carrot,cube,eggplant or all (default)")
     parser.add_argument("--episodes", type=int, default=80, help="demonstrations per task (default 80)")
@@ -57,38 +66,26 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     for name, minimum in (("episodes", 1), ("image_size", 14), ("workers", 1), ("seed", 0), ("driver_steps", 0)):
         if getattr(args, name) < minimum:
-            parser.error(f"--{name.replace('_', '-')} must be >= {minimum}, got {getattr(args, name)}")
+            raise UsageError(f"--{name.replace('_', '-')} must be >= {minimum}, got {getattr(args, name)}")
     if args.noise < 0 or not 0 <= args.noise_share <= 1:
-        parser.error(f"--noise must be >= 0 and --noise-share in [0, 1], got {args.noise}, {args.noise_share}")
-    try:
-        tasks = tuple(parse_tasks(args.tasks))
-    except ValueError as error:  # an unknown or repeated task name
-        print(error_line(error), file=sys.stderr)
-        return EXIT_USAGE
-    try:
-        with signals_as_interruptions():
-            settings = DemoSettings(tasks, args.episodes, args.noise, args.noise_share, args.image_size, args.seed,
-                                    driver=checked_driver(args.driver, args.image_size), driver_steps=args.driver_steps)
-            out = prepare_folder(args.out)
-            check_resumable(out, settings)
-            todo = pending(out, settings)
-            done = len(settings.shards()) - len(todo)
-            print(f"{len(todo)} of {len(settings.shards())} shards to make in {out}"
-                  + (f" ({done} kept)" if done else ""), file=sys.stderr)
-            kept = frames = 0
-            with tqdm(total=len(todo), unit="shard", disable=args.no_progress, file=sys.stderr) as bar:
-                for task, shard, shard_kept, shard_frames in generate(out, settings, args.workers):
-                    kept, frames = kept + shard_kept, frames + shard_frames
-                    bar.set_postfix(demos=kept, frames=frames)
-                    bar.update()
-                    if args.no_progress:
-                        print(f"{task} shard {shard}: {shard_kept} demos kept, {shard_frames} frames",
-                              file=sys.stderr)
-    except (DatasetError, FolderError, CheckpointError) as error:
-        print(error_line(error), file=sys.stderr)
-        return EXIT_USAGE
-    except KeyboardInterrupt as interruption:
-        return interrupted(interruption, "the shards written so far are kept; rerun the command to resume")
+        raise UsageError(f"--noise must be >= 0 and --noise-share in [0, 1], got {args.noise}, {args.noise_share}")
+    tasks = tuple(parse_tasks(args.tasks))  # an unknown or repeated task name: a TaskSelectionError
+    settings = DemoSettings(tasks, args.episodes, args.noise, args.noise_share, args.image_size, args.seed,
+                            driver=checked_driver(args.driver, args.image_size), driver_steps=args.driver_steps)
+    out = prepare_folder(args.out)
+    check_resumable(out, settings)
+    todo = pending(out, settings)
+    done = len(settings.shards()) - len(todo)
+    print(f"{len(todo)} of {len(settings.shards())} shards to make in {out}"
+          + (f" ({done} kept)" if done else ""), file=sys.stderr)
+    kept = frames = 0
+    with tqdm(total=len(todo), unit="shard", disable=args.no_progress, file=sys.stderr) as bar:
+        for task, shard, shard_kept, shard_frames in generate(out, settings, args.workers):
+            kept, frames = kept + shard_kept, frames + shard_frames
+            bar.set_postfix(demos=kept, frames=frames)
+            bar.update()
+            if args.no_progress:
+                print(f"{task} shard {shard}: {shard_kept} demos kept, {shard_frames} frames", file=sys.stderr)
     print(f"wrote {out}: {kept} demonstrations, {frames} frames made now", file=sys.stderr)
     return EXIT_DONE
 

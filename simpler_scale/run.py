@@ -4,9 +4,10 @@ Example:
     python -m simpler_scale.run --policy spatialvla --checkpoint tiny --method scale --tasks carrot --episodes 0:2 --record
 
 Re-running a command with the same ``--out`` resumes it: finished episodes are skipped. ``--from RUN_DIR`` (or
-``--config RUN_DIR/config.yaml``) reruns a folder's own configuration. Exit codes: 0 done, 1 a failure that kept the
-finished episodes (a dead env worker), 2 a usage or configuration error (one line naming the setting, its value and
-what is allowed), 130 interrupted (Ctrl-C), 143 terminated (SIGTERM); finished episodes are kept either way.
+``--config RUN_DIR/config.yaml``) reruns a folder's own configuration. Exit codes (``evaluation.exits``): 0 done, 1 a
+failure that kept the finished episodes (a dead env worker) or a bug (its traceback), 2 a user's mistake (a flag, a
+setting, a checkpoint, a folder: one line ``error: ...`` naming it, its value and what is allowed), 130 interrupted
+(Ctrl-C), 143 terminated (SIGTERM); finished episodes are kept either way.
 """
 
 from __future__ import annotations
@@ -18,10 +19,10 @@ import sys
 from pathlib import Path
 
 from simpler_scale.core.methods import method_names
-from simpler_scale.evaluation.cli import ClaimedRuns, UsageError, run_command
+from simpler_scale.evaluation.cli import KEPT, ClaimedRuns
 from simpler_scale.evaluation.config import available_policies, build_config
 from simpler_scale.evaluation.executors.queue import RunJob
-from simpler_scale.evaluation.exits import EXIT_DONE
+from simpler_scale.evaluation.exits import EXIT_DONE, ArgumentParser, UsageError, run_command
 from simpler_scale.evaluation.recording import DEFAULT_VIEWER_URL, viewer_reachable, viewer_url
 from simpler_scale.evaluation.run_folder import RUN_LOG
 from simpler_scale.results.folder import CONFIG_FILE
@@ -37,8 +38,8 @@ def _prog() -> str:
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog=_prog(), description=__doc__.split("\n\n")[0],
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = ArgumentParser(prog=_prog(), description=__doc__.split("\n\n")[0],
+                            formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--policy", choices=available_policies(), help="the backbone (required unless --config / "
                                                                         "--from names it)")
     parser.add_argument("--method", help=f"decoding method (default greedy): {', '.join(method_names())}")
@@ -101,8 +102,7 @@ def default_out(config: dict) -> Path:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = parse_args(argv)
-    return run_command(lambda: _run(args, argv if argv is not None else sys.argv[1:]))
+    return run_command(lambda: _run(parse_args(argv), argv if argv is not None else sys.argv[1:]), KEPT)
 
 
 def _run(args: argparse.Namespace, argv: list[str]) -> int:

@@ -9,8 +9,9 @@ Each (policy, checkpoint, method) gets the run folder ``DIR/<policy>_<checkpoint
 All pending episodes share one queue, grouped by checkpoint so a worker loads each checkpoint once. At the end DIR
 holds ``table.md`` / ``table.csv`` (the paper's Table 3 layout), ``deltas.md`` (each method against its block's
 greedy, paired Newcombe 95 % intervals) and ``table.png``. Exit codes as ``run``: 0, 1 (a dead env worker, or an
-episode's worker died more often than the retry bound allows), 2 (a mistake in the sweep file or the command line;
-one message naming the key), 130 (interrupted) and 143 (terminated); finished episodes are kept.
+episode's worker died more often than the retry bound allows; or a bug, with its traceback), 2 (a mistake in the
+sweep file or the command line; one line ``error: ...`` naming the key), 130 (interrupted) and 143 (terminated);
+finished episodes are kept.
 """
 
 from __future__ import annotations
@@ -21,9 +22,9 @@ import sys
 from pathlib import Path
 
 from simpler_scale.analysis.sweep_tables import DELTAS_MARKDOWN, TABLE_MARKDOWN, TABLE_PNG, write_sweep_outputs
-from simpler_scale.evaluation.cli import ClaimedRuns, UsageError, run_command, run_log_handler
+from simpler_scale.evaluation.cli import KEPT, ClaimedRuns, run_log_handler
 from simpler_scale.evaluation.executors.queue import RunJob
-from simpler_scale.evaluation.exits import EXIT_DONE
+from simpler_scale.evaluation.exits import EXIT_DONE, ArgumentParser, UsageError, run_command
 from simpler_scale.evaluation.grid import PlannedRun, SweepFile, load_sweep, plan_runs
 from simpler_scale.evaluation.run_folder import RUN_LOG
 from simpler_scale.results.summary import write_tables
@@ -42,8 +43,8 @@ def _episode_log(job: RunJob) -> logging.Logger:
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="python -m simpler_scale.sweep", description=__doc__.split("\n\n")[0],
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = ArgumentParser(prog="python -m simpler_scale.sweep", description=__doc__.split("\n\n")[0],
+                            formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("sweep", type=Path, metavar="SWEEP.yaml", help="the sweep file (see configs/sweeps/)")
     parser.add_argument("--out", type=Path, help="sweep folder (default runs/sweeps/<name>)")
     parser.add_argument("--executor", choices=["local", "ray"], default="local", help="where episodes run")
@@ -55,8 +56,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = parse_args(argv)
-    return run_command(lambda: _sweep(args))
+    return run_command(lambda: _sweep(parse_args(argv)), KEPT)
 
 
 def write_outputs(planned: list[PlannedRun], out: Path) -> str:

@@ -5,13 +5,13 @@
 Behaviour cloning of the SpatialVLA architecture on ``simpler_scale.demos`` folders, on the CPU
 (``simpler_scale.imitation.training``). CKPT becomes a checkpoint folder in the official layout (``--policy
 spatialvla --checkpoint CKPT``), with ``train_log.jsonl`` and a resumable ``train_state/``: rerun the same command
-to continue an interrupted run, or with a larger ``--steps`` to train further. Exit code 2 with one line for bad
-settings; 130 on Ctrl-C, 143 on SIGTERM (the last saved state stays).
+to continue an interrupted run, or with a larger ``--steps`` to train further. Exit code 2 with one line for a bad
+flag or setting (``error: ...``); 130 on Ctrl-C, 143 on SIGTERM (the last saved state stays); the other codes as
+every command's (``simpler_scale.evaluation.exits``).
 """
 
 from __future__ import annotations
 
-import argparse
 import sys
 from pathlib import Path
 
@@ -19,16 +19,21 @@ import torch
 from tqdm import tqdm
 
 from envs.tasks import parse_tasks
-from policies.checkpoints import CheckpointError
 from policies.spatialvla.loading import shipped_folder
-from simpler_scale.evaluation.exits import EXIT_DONE, EXIT_USAGE, error_line, interrupted, signals_as_interruptions
-from simpler_scale.imitation.dataset import DatasetError
-from simpler_scale.imitation.training import MODEL_SIZES, STATE, TrainingError, TrainSettings, train
-from simpler_scale.results.folder import FolderError, prepare_folder
+from simpler_scale.evaluation.exits import EXIT_DONE, ArgumentParser, UsageError, run_command
+from simpler_scale.imitation.training import MODEL_SIZES, STATE, TrainSettings, train
+from simpler_scale.results.folder import prepare_folder
+
+KEPT = "rerun the command to resume from the last saved state"
+"""What an interrupted or failed ``train`` keeps (``run_command``'s ``what_stays``)."""
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m simpler_scale.train", description=__doc__.split("\n")[0])
+    return run_command(lambda: _train(argv), KEPT)
+
+
+def _train(argv: list[str] | None) -> int:
+    parser = ArgumentParser(prog="python -m simpler_scale.train", description=__doc__.split("\n")[0])
     parser.add_argument("--data", type=Path, nargs="+", required=True,
                         help="demonstration folders (python -m simpler_scale.demos), trained on as one set")
     parser.add_argument("--out", type=Path, required=True, help="the checkpoint folder (created, or resumed)")
@@ -61,47 +66,35 @@ def main(argv: list[str] | None = None) -> int:
     for name, minimum in (("steps", 1), ("batch_size", 1), ("seed", 0), ("shift", 0), ("label_kernel", 0),
                           ("scene_weight", 0), ("action_rows", 0)):
         if getattr(args, name) < minimum:
-            parser.error(f"--{name.replace('_', '-')} must be >= {minimum}, got {getattr(args, name)}")
+            raise UsageError(f"--{name.replace('_', '-')} must be >= {minimum}, got {getattr(args, name)}")
     if not args.lr > 0:
-        parser.error(f"--lr must be > 0, got {args.lr}")
+        raise UsageError(f"--lr must be > 0, got {args.lr}")
     if not 0 < args.no_op_weight <= 1:
-        parser.error(f"--no-op-weight must be in (0, 1], got {args.no_op_weight}")
+        raise UsageError(f"--no-op-weight must be in (0, 1], got {args.no_op_weight}")
     folders = [folder.resolve() for folder in args.data]
     if len(set(folders)) < len(folders):
-        parser.error(f"--data names a folder twice: {' '.join(map(str, args.data))}")
+        raise UsageError(f"--data names a folder twice: {' '.join(map(str, args.data))}")
     init = str((shipped_folder(args.init) or Path(args.init)).resolve()) if args.init else None
     if args.threads:
         torch.set_num_threads(args.threads)
-    try:
-        tasks = None if args.tasks == "all" else tuple(parse_tasks(args.tasks))
-    except ValueError as error:  # an unknown or repeated task name
-        print(error_line(error), file=sys.stderr)
-        return EXIT_USAGE
-    try:
-        with signals_as_interruptions():
-            settings = TrainSettings(tuple(map(str, folders)), tasks, args.steps, args.batch_size, args.lr,
-                                     seed=args.seed, init=init,
-                                     no_op_weight=args.no_op_weight, size=MODEL_SIZES[args.size],
-                                     label_kernel=args.label_kernel, shift=args.shift, scene_weight=args.scene_weight,
-                                     action_rows=args.action_rows)
-            out = prepare_folder(args.out)
-            resumed = (out / STATE / "state.json").exists()
-            with tqdm(total=args.steps, unit="step", disable=args.no_progress, file=sys.stderr) as bar:
-                def progress(record: dict) -> None:
-                    bar.n = record["step"]
-                    bar.set_postfix(loss=record["loss"], acc=record["token_accuracy"])
-                    if args.no_progress:
-                        print(f"step {record['step']}: loss {record['loss']:.4f}, token accuracy "
-                              f"{record['token_accuracy']:.3f}", file=sys.stderr)
+    tasks = None if args.tasks == "all" else tuple(parse_tasks(args.tasks))  # a bad list: a TaskSelectionError
+    settings = TrainSettings(tuple(map(str, folders)), tasks, args.steps, args.batch_size, args.lr, seed=args.seed,
+                             init=init, no_op_weight=args.no_op_weight, size=MODEL_SIZES[args.size],
+                             label_kernel=args.label_kernel, shift=args.shift, scene_weight=args.scene_weight,
+                             action_rows=args.action_rows)
+    out = prepare_folder(args.out)
+    resumed = (out / STATE / "state.json").exists()
+    with tqdm(total=args.steps, unit="step", disable=args.no_progress, file=sys.stderr) as bar:
+        def progress(record: dict) -> None:
+            bar.n = record["step"]
+            bar.set_postfix(loss=record["loss"], acc=record["token_accuracy"])
+            if args.no_progress:
+                print(f"step {record['step']}: loss {record['loss']:.4f}, token accuracy "
+                      f"{record['token_accuracy']:.3f}", file=sys.stderr)
 
-                if resumed:
-                    print(f"resuming the training in {out}", file=sys.stderr)
-                train(out, settings, progress)
-    except (DatasetError, TrainingError, FolderError, CheckpointError) as error:
-        print(error_line(error), file=sys.stderr)
-        return EXIT_USAGE
-    except KeyboardInterrupt as interruption:
-        return interrupted(interruption, "rerun the command to resume from the last saved state")
+        if resumed:
+            print(f"resuming the training in {out}", file=sys.stderr)
+        train(out, settings, progress)
     print(f"wrote {out} (--policy spatialvla --checkpoint {out})", file=sys.stderr)
     return EXIT_DONE
 

@@ -4,6 +4,8 @@ one place that gives every process a test starts the same signals and environmen
 from __future__ import annotations
 
 import os
+import re
+import shlex
 import signal
 from pathlib import Path
 
@@ -11,6 +13,15 @@ import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 SHARED = Path(os.environ.get("SIMPLER_SHARED", REPO.parent / "shared"))
+
+
+def quickstart_arguments() -> list[str]:
+    """The Quickstart's job (``scripts/dev run`` without arguments), read from the script so the tests play exactly
+    what the README tells a user to run; without its ``--out``."""
+    line = re.search(r"^demo=\((.*)\)$", (REPO / "scripts" / "dev").read_text(), re.MULTILINE).group(1)
+    arguments = shlex.split(line)
+    out = arguments.index("--out")
+    return arguments[:out] + arguments[out + 2:]
 
 
 def pytest_configure(config):
@@ -55,12 +66,10 @@ def bridge_envs():
 
 @pytest.fixture(scope="session")
 def demo_run(tmp_path_factory) -> Path:
-    """The README's main job: the reference SpatialVLA, SCALE, carrot episodes 0 and 1, recorded. Run once per session: the
-    run command's tests and the analysis's read the same folder (none changes its episodes)."""
+    """The Quickstart's job (``quickstart_arguments``), recorded. Run once per session: the run command's tests and
+    the analysis's read the same folder (none changes its episodes)."""
     from simpler_scale.run import main
 
     out = tmp_path_factory.mktemp("demo") / "run"
-    code = main(["--policy", "spatialvla", "--checkpoint", "reference", "--method", "scale", "--tasks", "carrot",
-                 "--episodes", "0:2", "--record", "--out", str(out), "--no-progress"])
-    assert code == 0
+    assert main([*quickstart_arguments(), "--out", str(out), "--no-progress"]) == 0
     return out

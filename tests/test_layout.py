@@ -237,6 +237,17 @@ def test_function_local_imports_say_why_they_are_deferred(modules):
     assert not problems, report(problems, "undeclared function-local imports")
 
 
+def test_nothing_outside_the_tests_imports_them():
+    """A helper only the tests use lives in tests/; the packages and scripts/ never import it (a script runs where
+    tests/ may not be, and the wheel has none)."""
+    scripts = [(path.stem, path) for path in sorted((REPO / "scripts").rglob("*.py"))]
+    files = [(name, path) for name, (path, _) in project_imports().items()] + scripts
+    problems = [where(path, imp) for name, path in files
+                for imp in imports_of(name, path.read_text(encoding="utf-8"), set())
+                if imp.target.split(".")[0] == "tests"]
+    assert not problems, report(problems, "imports of the tests outside them")
+
+
 KNOWN = {"simpler_scale.core.methods", "simpler_scale.results.folder", "simpler_scale.run",
          "simpler_scale.bench.bench_steps",
          "simpler_scale.bench.bench_decoding", "envs.tasks", "policies.checkpoints", "simpler_scale.evaluation.config"}

@@ -1,4 +1,7 @@
-"""The wheel ships what the code reads at run time, and building it (or the editable install) warns about nothing.
+"""The wheel ships what the code reads at run time, code and configs only (no weights, logs or data: the trained
+checkpoints live in the repository's top-level ``checkpoints/``), and building it (or the editable install) warns
+about nothing. The tracked tree keeps weights and logs out of the packages and stays small enough to clone for the
+Quickstart.
 
 The build runs on a copy of the checkout, so a stale ``build/`` or ``*.egg-info`` cannot add or hide a file. The
 import check runs in a fresh interpreter whose only project code is the unzipped wheel: not the checkout, not the
@@ -13,13 +16,20 @@ import shutil
 import subprocess
 import sys
 import zipfile
-from pathlib import Path
+from pathlib import Path, PurePosixPath
 
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 SHIPPED = ("simpler_scale", "envs", "policies", "configs")
 """The top-level packages of the wheel; every ``.py`` and ``.yaml`` under them is read at run time."""
+SHIPPED_SUFFIXES = {".py", ".yaml"}
+"""What the wheel holds: code and configs."""
+CHECKPOINTS = REPO / "checkpoints"
+"""The trained checkpoints: in the repository, not in the wheel."""
+WEIGHTS_AND_LOGS = ("*.safetensors", "*.jsonl")
+TRACKED_LIMIT = 10 * 10**6
+"""Bytes the tracked tree may hold outside ``checkpoints/``: what a clone for the Quickstart fetches."""
 NOT_COPIED = (".git", ".venv", "build", "*.egg-info", "__pycache__", "runs", "shared", ".*cache", ".hypothesis")
 EDITABLE_NOTICE = "Editable installation."
 """Setuptools' notice on every editable install, whatever the configuration (scripts/setup.sh silences it)."""
@@ -91,6 +101,44 @@ def test_the_wheel_holds_every_module_and_data_file_and_nothing_else(wheel):
     assert sorted(expected - names) == [], "the wheel lacks these files"
     tops = {name.split("/")[0] for name in names if not name.split("/")[0].endswith(".dist-info")}
     assert tops == set(SHIPPED), f"the wheel's top-level entries are {sorted(tops)}, expected {sorted(SHIPPED)}"
+
+
+def test_the_wheel_ships_code_and_configs_only(wheel):
+    path, _ = wheel
+    files = [PurePosixPath(name) for name in zipfile.ZipFile(path).namelist()
+             if not name.endswith("/") and not name.split("/")[0].endswith(".dist-info")]
+    others = [str(f) for f in files if f.suffix not in SHIPPED_SUFFIXES]
+    assert others == [], "the wheel ships more than code and configs"
+    assert [str(f) for f in files if any(f.match(pattern) for pattern in WEIGHTS_AND_LOGS)] == []
+    shipped_checkpoints = {"checkpoints", *(p.name for p in CHECKPOINTS.iterdir() if p.is_dir())}
+    assert [str(f) for f in files if shipped_checkpoints & set(f.parts[:-1])] == [], "the wheel ships a checkpoint"
+
+
+def tracked_files() -> list[PurePosixPath]:
+    """``git ls-files`` of this checkout; skips where the tests do not run from a git checkout of the repository."""
+    if shutil.which("git") is None:
+        pytest.skip("no git on this machine")
+    top = subprocess.run(["git", "-C", str(REPO), "rev-parse", "--show-toplevel"], capture_output=True, text=True,
+                         timeout=60)
+    if top.returncode != 0 or Path(top.stdout.strip()).resolve() != REPO:
+        pytest.skip(f"{REPO} is not a git checkout ({top.stderr.strip() or top.stdout.strip()})")
+    listed = subprocess.run(["git", "-C", str(REPO), "ls-files", "-z"], capture_output=True, text=True, timeout=60)
+    assert listed.returncode == 0, listed.stderr
+    return [PurePosixPath(name) for name in listed.stdout.split("\0") if name]
+
+
+def test_no_weights_or_logs_are_tracked_inside_the_packages():
+    inside = [str(f) for f in tracked_files() if f.parts[0] in ("simpler_scale", "envs", "policies")
+              and any(f.match(pattern) for pattern in WEIGHTS_AND_LOGS)]
+    assert inside == [], "weights and logs belong in checkpoints/ (or docs/ for logs), not in the packages"
+
+
+def test_the_tracked_tree_outside_checkpoints_is_small():
+    sizes = {str(f): (REPO / f).stat().st_size for f in tracked_files()
+             if f.parts[0] != CHECKPOINTS.name and (REPO / f).is_file()}
+    largest = sorted(sizes, key=sizes.get, reverse=True)[:5]
+    assert sum(sizes.values()) < TRACKED_LIMIT, f"the tracked tree outside checkpoints/ holds " \
+        f"{sum(sizes.values()) / 1e6:.1f} MB (limit {TRACKED_LIMIT / 1e6:.0f} MB); the largest: {largest}"
 
 
 @pytest.mark.slow  # a fresh interpreter imports torch: 6 to 12 s on two busy cores

@@ -1,7 +1,8 @@
 """π0-FAST (PaliGemma + FAST action tokens) for the SIMPLER-WidowX Bridge tasks, in PyTorch on transformers.
 
-``load(checkpoint, device, dtype)`` gives the policy (a LeRobot ``pi0_fast`` folder, a plain PaliGemma folder, an
-openpi checkpoint or its conversion, a hub id, or "tiny"); ``FASTTokenizer`` is the action tokenizer on its own.
+``load(checkpoint, device, dtype)`` gives the backbone, a ``ChunkPredictor`` (from a LeRobot ``pi0_fast`` folder, a
+plain PaliGemma folder, an openpi checkpoint or its conversion, a hub id, or "tiny"); ``FASTTokenizer`` is the action
+tokenizer on its own.
 """
 
 from policies.pi0fast.configuration import Pi0FastConfig

@@ -6,7 +6,7 @@ onto the embedding), the processor pipelines with QUANTILES normalisers holding 
 FAST tokenizers — with two fields more (the action-tokenizer step's PaliGemma tokenizer and ``fast_skip_tokens``,
 which LeRobot's save leaves to defaults that fetch ``google/paligemma-3b-pt-224``), plus ``openpi_conversion.json``:
 the architecture and the openpi policy I/O, with which this project's loader reproduces the direct load bit for bit
-(LeRobot ignores the file; see the README for what LeRobot then does differently).
+(LeRobot ignores the file; see docs/checkpoints.md for what LeRobot then does differently).
 """
 
 from __future__ import annotations
@@ -43,9 +43,12 @@ def convert_openpi(source: str, out: Path, preset_name: str | None = None, token
         raise CheckpointError(f"{source} is not an openpi checkpoint (no params/ or assets/*/norm_stats.json)")
     partial = out.with_name(out.name + ".partial")
     shutil.rmtree(partial, ignore_errors=True)
-    partial.mkdir(parents=True)
-    _write_folder(policy, partial, preset_name or DEFAULT_PRESET, source)
-    partial.rename(out)
+    try:
+        partial.mkdir(parents=True)
+        _write_folder(policy, partial, preset_name or DEFAULT_PRESET, source)
+        partial.rename(out)
+    except OSError as error:  # a parent that cannot be written, a full disk: a user's to fix
+        raise CheckpointError(f"cannot write the converted folder {out} ({error.strerror or error})") from None
     return out
 
 

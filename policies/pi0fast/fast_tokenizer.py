@@ -168,10 +168,14 @@ class FASTTokenizer:
         zeros (counted in ``counts.failures`` and logged). ``relaxed`` (LeRobot's policy): zero-pad or right-truncate
         to T·D coefficients instead (counted in ``counts.padded`` / ``counts.truncated``).
         """
-        time_horizon = time_horizon or self.time_horizon
-        action_dim = action_dim or self.action_dim
-        if not time_horizon or not action_dim:
-            raise ValueError("decode needs time_horizon and action_dim (this tokenizer's config does not fix them)")
+        time_horizon, action_dim = self._chunk_shape(time_horizon, action_dim)
+        chunk = self.try_decode(ids, time_horizon, action_dim, relaxed=relaxed)
+        return np.zeros((time_horizon, action_dim)) if chunk is None else chunk
+
+    def try_decode(self, ids: Sequence[int], time_horizon: int | None = None, action_dim: int | None = None, *,
+                   relaxed: bool = False) -> np.ndarray | None:
+        """``decode``, with None where it would return its failure's zeros (counted and logged all the same)."""
+        time_horizon, action_dim = self._chunk_shape(time_horizon, action_dim)
         ids = [int(i) for i in ids]
         known = [i for i in ids if 0 <= i < self.bpe_vocab_size]
         self.counts.decoded += 1
@@ -184,15 +188,15 @@ class FASTTokenizer:
         if UNDECODABLE in text:
             self.counts.failures += 1
             logger.warning("FAST: ids %s do not form valid UTF-8 (their bytes split a character); returning zeros", ids)
-            return np.zeros((time_horizon, action_dim))
+            return None
         coefficients = np.array([ord(c) for c in text], dtype=np.int64) + self.min_token
         if coefficients.size != expected:
             if not relaxed:
                 self.counts.failures += 1
                 logger.warning("FAST: ids %s decode to %d coefficients, not %d×%d; returning zeros", ids,
                                coefficients.size, time_horizon, action_dim)
-                coefficients = np.zeros(expected, dtype=np.int64)
-            elif coefficients.size < expected:
+                return None
+            if coefficients.size < expected:
                 self.counts.padded += 1
                 coefficients = np.pad(coefficients, (0, expected - coefficients.size))
             else:
@@ -201,6 +205,13 @@ class FASTTokenizer:
         return idct(coefficients.reshape(time_horizon, action_dim) / self.scale, axis=0, norm="ortho")
 
     # ----------------------------------------------------------------------------------------------- internals
+    def _chunk_shape(self, time_horizon: int | None, action_dim: int | None) -> tuple[int, int]:
+        time_horizon = time_horizon or self.time_horizon
+        action_dim = action_dim or self.action_dim
+        if not time_horizon or not action_dim:
+            raise ValueError("decode needs time_horizon and action_dim (this tokenizer's config does not fix them)")
+        return time_horizon, action_dim
+
     def _representable_symbols(self) -> np.ndarray:
         """Symbols s whose character survives a BPE round trip; any string of them then does too."""
         candidates = [chr(s) for s in range(max(self.vocab_size, self.bpe_vocab_size) + 1)]

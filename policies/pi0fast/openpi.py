@@ -11,6 +11,7 @@ leaf has one (openpi's ``restore_params`` rule: SigLIP has a real ``value`` sub-
 
 from __future__ import annotations
 
+import json
 import math
 from dataclasses import asdict
 from pathlib import Path
@@ -92,6 +93,33 @@ def read_params(step: Path) -> dict[str, torch.Tensor]:
                                         f"the checkpoint is incomplete or corrupt (fetch it again)") from None
         leaves[name] = _tensor(array)
     return leaves
+
+
+WRITE_CHUNK_BYTES = 64 * 2**20
+
+
+def write_params(step: Path, leaves: dict[str, np.ndarray]) -> None:
+    """``<step>/params`` holding ``leaves`` (names as ``read_params`` returns them, ``PaliGemma/llm/...``): the layout
+    ``read_params`` reads (OCDBT + zarr, every leaf name ending in ``value``), without the bookkeeping files orbax
+    adds and the reader ignores. For trees no checkpoint has: a test's wrong shape, ``scripts/lerobot_check.py``'s
+    full-size random tree."""
+    import tensorstore  # deferred, as in read_params: the optional extra
+
+    root = (Path(step) / PARAMS).resolve()
+    root.mkdir(parents=True)
+    context = tensorstore.Context()
+    tree = {}
+    for name, array in leaves.items():
+        keys = [PARAMS, *name.split("/"), "value"]
+        tree[str(tuple(keys))] = {"key_metadata": [{"key": key, "key_type": 2} for key in keys],
+                                  "value_metadata": {"value_type": "np.ndarray", "skip_deserialize": False}}
+        rows = max(1, WRITE_CHUNK_BYTES // max(1, array[:1].nbytes)) if array.ndim else 1
+        chunks = [min(rows, array.shape[0]), *array.shape[1:]] if array.ndim else []
+        dtype = "bfloat16" if array.dtype.name == "bfloat16" else array.dtype.str
+        spec = {"driver": "zarr", "kvstore": {"driver": "ocdbt", "base": f"file://{root}/", "path": ".".join(keys)},
+                "metadata": {"shape": list(array.shape), "chunks": chunks, "dtype": dtype}}
+        tensorstore.open(spec, create=True, context=context).result().write(array).result()
+    (root / TREE_METADATA).write_text(json.dumps({"tree_metadata": tree, "use_zarr3": False}))
 
 
 def _tensor(array: np.ndarray) -> torch.Tensor:

@@ -1,4 +1,5 @@
-"""The π0-FAST policy adapter: Bridge observations in, 7-D WidowX actions out, decoding through the core's methods.
+"""The π0-FAST backbone, a ``ChunkPredictor``: Bridge observations in, action chunks out, decoding through the core's
+methods.
 
 Per model call: resize the frame to 224, normalise and discretise the 8-D Bridge state into the prompt, then
 ``generate(choose)`` encodes the image (inside, so the method's vision temperature applies), prefills the
@@ -9,9 +10,11 @@ is every FAST id (contiguous PaliGemma ids ``vocab − 1 − skip − fast``); F
 SCALE's ``sampled_positions=5`` samples the five lowest-frequency tokens. Generation stops at a terminator or after
 ``max_decoding_steps``.
 
-The decoded chunk (``chunk_size`` steps) is un-normalised with the checkpoint's statistics; the first
-``execute_steps`` (4) are executed open-loop before the model is asked again, as the community SIMPLER wrappers do
-(``policies.chunking.ActionQueue``), and each goes through ``policies.bridge_io.to_env_action``.
+The decoded chunk (``chunk_size`` steps) is un-normalised with the checkpoint's statistics (``predict_chunks``); in
+an episode (``policies.chunking.ChunkBroker``) the first ``execute_steps`` (4) are executed open-loop before the model
+is asked again, as the community SIMPLER wrappers do (``policies.chunking.ActionQueue``), and each goes through
+``policies.bridge_io.to_env_action``. A generation without the action part its format requires, or whose FAST ids do
+not decode, gives a zero chunk, flagged in ``ChunkPrediction.decode_failed`` and logged.
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from policies.chunking import ActionQueue, ChunkPolicyBase
+from policies.chunking import ActionQueue, methods_for
 from policies.pi0fast.configuration import Pi0FastConfig
 from policies.pi0fast.fast_tokenizer import FASTTokenizer
 from policies.pi0fast.modeling import Pi0FastModel
@@ -62,7 +65,10 @@ class PreparedInputs:
     prompt_mask: list[bool]
 
 
-class Pi0FastPolicy(ChunkPolicyBase):
+class Pi0FastPolicy:
+    """The backbone's ``ChunkPredictor``: batched model calls (``predict_chunks``), each episode queueing the first
+    ``execute_steps`` actions of a chunk (``new_executor``)."""
+
     name = "pi0fast"
 
     def __init__(self, model: Pi0FastModel, config: Pi0FastConfig, text_tokenizer: TextTokenizer,
@@ -84,36 +90,24 @@ class Pi0FastPolicy(ChunkPolicyBase):
                              f"FAST ids")
         self.fast_slice = VocabSlice("fast", start, stop)
         self.attention = AttentionTemperature(model.vision_attention_modules())
-        self.missing_prefix = 0  # generations without the "Action:" part their format requires (decoded to zeros)
-        self.last_generated_batch: list[list[int]] = []  # PaliGemma ids of the latest model call, per sample
-        self.reset()
 
-    # ------------------------------------------------------------------------------------------- the Policy API
+    # ------------------------------------------------------------------------------------ the ChunkPredictor API
     def new_executor(self) -> ActionQueue:
         return ActionQueue(self.execute_steps)
-
-    @property
-    def last_generated(self) -> list[int] | None:
-        """The first sample's PaliGemma ids of the latest model call."""
-        return self.last_generated_batch[0] if self.last_generated_batch else None
 
     def vision_attention_modules(self) -> list[nn.Module]:
         return self.model.vision_attention_modules()
 
-    def _predict_chunks(self, observations: Sequence[Observation], methods: Sequence[DecodingMethod]
-                        ) -> ChunkPrediction:
-        """The un-normalised (B, chunk_size, action_dim) chunks; a generation that does not decode gives zeros."""
+    def predict_chunks(self, observations: Sequence[Observation], methods: Sequence[DecodingMethod] | None = None
+                       ) -> ChunkPrediction:
+        """One batched model call (greedy unless ``methods``): the un-normalised (B, chunk_size, action_dim) chunks,
+        before chunk execution and the env mapping, and each sample's generated PaliGemma ids; a generation that
+        does not decode gives zeros and ``decode_failed``."""
+        methods = methods_for(observations, methods)
         generated, traces = MethodBatch(methods).decode(self.token_loop(observations), self.attention)
-        self.last_generated_batch = generated
-        chunks, failures = [], []
-        for ids in generated:
-            before = self._failures_since_loading()
-            chunks.append(self.unnormalize(self.decode_actions(ids)))
-            failures.append(self._failures_since_loading() > before)
-        return ChunkPrediction(np.stack(chunks), traces, failures)
-
-    def _failures_since_loading(self) -> int:
-        return self.fast.counts.failures + self.missing_prefix
+        decoded = [self.try_decode_actions(ids) for ids in generated]
+        chunks = [self.unnormalize(self._zeros() if chunk is None else chunk) for chunk in decoded]
+        return ChunkPrediction(np.stack(chunks), traces, [chunk is None for chunk in decoded], generated)
 
     def token_loop(self, observations: Sequence[Observation]) -> Callable[[BatchChooser], list[list[int]]]:
         """``generate(choose)`` for one batched model call: returns each sample's generated PaliGemma ids.
@@ -204,15 +198,27 @@ class Pi0FastPolicy(ChunkPolicyBase):
 
     def decode_actions(self, generated: list[int]) -> np.ndarray:
         """The normalised (chunk_size, action_dim) chunk of a generation, in float32 as LeRobot returns it (float64
-        under openpi's normaliser, whose numpy transforms keep the decoder's float64)."""
+        under openpi's normaliser, whose numpy transforms keep the decoder's float64); zeros where it does not
+        decode."""
+        chunk = self.try_decode_actions(generated)
+        return self._zeros() if chunk is None else chunk
+
+    def try_decode_actions(self, generated: list[int]) -> np.ndarray | None:
+        """``decode_actions``, with None for a generation that decodes to no action: it has no action part (logged
+        here), or its FAST ids do not spell a chunk (logged and counted in ``fast.counts``)."""
         fast_ids = self.fast_ids(generated)
-        shape = (self.config.chunk_size, self.config.action_dim)
-        dtype = np.float64 if self.normalizer.convention == "openpi" else np.float32
         if fast_ids is None:
-            self.missing_prefix += 1
             logger.warning("π0-FAST: the generation %s has no 'Action:' part; returning a zero chunk", generated)
-            return np.zeros(shape, dtype=dtype)
-        return self.fast.decode(fast_ids, *shape, relaxed=self.config.relaxed_decoding).astype(dtype)
+            return None
+        chunk = self.fast.try_decode(fast_ids, self.config.chunk_size, self.config.action_dim,
+                                     relaxed=self.config.relaxed_decoding)
+        return None if chunk is None else chunk.astype(self._action_dtype())
+
+    def _action_dtype(self) -> type:
+        return np.float64 if self.normalizer.convention == "openpi" else np.float32
+
+    def _zeros(self) -> np.ndarray:
+        return np.zeros((self.config.chunk_size, self.config.action_dim), dtype=self._action_dtype())
 
     def unnormalize(self, normalized: np.ndarray) -> np.ndarray:
         return self.normalizer.unnormalize(ACTION_KEY, torch.from_numpy(normalized)).numpy()

@@ -12,12 +12,17 @@ slips or lands on its tip.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 from transforms3d.axangles import mat2axangle
 from transforms3d.euler import euler2mat
 from transforms3d.quaternions import quat2mat
+
+from simpler_scale.core.methods import DecodingMethod
+from simpler_scale.core.policy import StepOutput
+from simpler_scale.core.types import Observation
 
 OPEN, CLOSE = 1.0, -1.0
 TOP_DOWN = np.array([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]])
@@ -46,21 +51,20 @@ class ExpertConfig:
 
 class ScriptedExpert:
     """Phases: approach → descend → close → lift → carry → lower → release → retreat → hold; a missed grasp goes
-    through regrasp back to approach. Each phase method returns an action, or None after switching phase."""
+    through regrasp back to approach. Each phase method returns an action, or None after switching phase.
+
+    A ``Policy`` (``reset`` / ``act_batch``) that never calls a model; ``act`` is one episode's step."""
 
     name = "scripted"
     checkpoint = "privileged"
 
     def __init__(self, config: ExpertConfig | None = None):
         self.config = config or ExpertConfig()
-        self.last_trace = None
         self.reset()
 
     def reset(self, episodes: int = 1) -> None:
         """Starts ``episodes`` episodes played side by side: this object is the first, each other has its own."""
         self._others = [ScriptedExpert(self.config) for _ in range(episodes - 1)]
-        self.last_traces = [None] * episodes  # it never calls a model ...
-        self.decode_failures = [0] * episodes  # ... so nothing fails to decode
         self.phase = "approach"
         self.attempts = 1
         self._phase_steps = 0
@@ -71,16 +75,19 @@ class ScriptedExpert:
     def vision_attention_modules(self) -> list:
         return []
 
-    def act_batch(self, observations, methods=None) -> np.ndarray:
-        """The (B, 7) next actions of the B episodes started by ``reset(B)``, each from its own expert state."""
+    def act_batch(self, observations: Sequence[Observation], methods: Sequence[DecodingMethod] | None = None
+                  ) -> StepOutput:
+        """The next actions of the B episodes started by ``reset(B)``, each from its own expert state; ``methods``
+        are accepted for the Policy interface and ignored (nothing is decoded: no traces, no decode failures)."""
         experts = [self, *self._others]
         if len(observations) != len(experts):
             raise ValueError(f"{len(observations)} observations for {len(experts)} episodes; call "
                              f"reset({len(observations)}) first")
-        return np.stack([expert.act(observation) for expert, observation in zip(experts, observations, strict=True)])
+        actions = np.stack([expert.act(observation) for expert, observation in zip(experts, observations, strict=True)])
+        return StepOutput(actions, [None] * len(experts), [False] * len(experts))
 
-    def act(self, observation, method=None) -> np.ndarray:
-        """The next 7-D action; ``method`` is accepted for the Policy interface and ignored (nothing is decoded)."""
+    def act(self, observation: Observation) -> np.ndarray:
+        """This expert's next 7-D action (one episode: the first of ``act_batch``'s)."""
         missing = [key for key in REQUIRED_EXTRAS if key not in observation.extras]
         if missing:
             raise ValueError(f"the scripted expert needs the privileged observation extras {missing} (from envs)")

@@ -30,11 +30,6 @@ def full_config() -> SpatialVLAConfig:
     return SpatialVLAConfig.from_dict(architecture(ARCHITECTURE)["config"])
 
 
-def published_parameter_count() -> int:
-    """Parameters implied by the published index: every tensor is stored in bfloat16 (2 bytes)."""
-    return architecture(ARCHITECTURE)["published_total_bytes"] // 2
-
-
 def stand_in_tokenizer(config: SpatialVLAConfig) -> Tokenizer:
     """A Unigram tokenizer with Gemma's special ids, whole-word pieces for the Bridge instructions and unused
     fillers up to ``<image>``'s id, then ``<image>`` and the action tokens as added tokens (their real ids)."""

@@ -39,9 +39,9 @@ def shipped_folder(checkpoint: str | Path) -> Path | None:
 
 def load(checkpoint: str | Path = DEFAULT_CHECKPOINT, device: str | torch.device = "cpu",
          dtype: torch.dtype | str | None = None, *, unnorm_key: str = DEFAULT_UNNORM_KEY) -> SpatialVLAPolicy:
-    """The SpatialVLA policy from a checkpoint folder, a Hub id (online), ``"tiny"`` (untrained, no files),
-    ``"random-full"`` (the full-size architecture with random weights, for timing; bfloat16 unless ``dtype``) or a
-    shipped checkpoint by name (``SHIPPED_CHECKPOINTS``)."""
+    """The SpatialVLA backbone (a ``ChunkPredictor``) from a checkpoint folder, a Hub id (online), ``"tiny"``
+    (untrained, no files), ``"random-full"`` (the full-size architecture with random weights, for timing; bfloat16
+    unless ``dtype``) or a shipped checkpoint by name (``SHIPPED_CHECKPOINTS``)."""
     if str(checkpoint) == "random-full":
         return build_full_policy(device=device, dtype=resolve_dtype(dtype, "bfloat16"), unnorm_key=unnorm_key)
     if str(checkpoint) == "tiny":

@@ -1,9 +1,10 @@
-"""The SpatialVLA adapter the runner drives: one model call per control step, chunk ensembling, Bridge mapping.
+"""The SpatialVLA backbone, a ``ChunkPredictor``: one model call per control step, chunk ensembling.
 
 Per control step (SimplerEnv's ``SpatialVLAInference.step`` for widowx_bridge): resize to 224 (area), prompt
 ``<image>×256 <bos> instruction \\n``, 12 action tokens [translation, rotation, gripper] × 4 chosen by the decoding
-method, decoded to a (4, 7) un-normalised chunk, ensembled over the last 4 chunks (temp −0.8,
-``policies.chunking.ActionEnsembler``), then mapped to the env's [xyz, axis-angle, ±1 gripper].
+method, decoded to a (4, 7) un-normalised chunk (``predict_chunks``); in an episode (``policies.chunking.ChunkBroker``)
+ensembled over the last 4 chunks (temp −0.8, ``policies.chunking.ActionEnsembler``), then mapped to the env's
+[xyz, axis-angle, ±1 gripper].
 """
 
 from __future__ import annotations
@@ -14,7 +15,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from policies.chunking import ActionEnsembler, ChunkPolicyBase
+from policies.chunking import ActionEnsembler, methods_for
 from policies.spatialvla.configuration import SpatialVLAConfig
 from policies.spatialvla.modeling import SpatialVLAModel
 from policies.spatialvla.processing import (
@@ -34,8 +35,9 @@ PIXEL_DTYPE = torch.bfloat16
 """The dtype the pixel values reach the model in: the original ``predict_action`` casts its inputs to bfloat16."""
 
 
-class SpatialVLAPolicy(ChunkPolicyBase):
-    """One model call per control step for a batch of episodes (``reset(episodes)``), each with its own ensembler."""
+class SpatialVLAPolicy:
+    """The backbone's ``ChunkPredictor``: batched model calls (``predict_chunks``), each episode ensembling its
+    chunks (``new_executor``)."""
 
     name = "spatialvla"
 
@@ -50,15 +52,9 @@ class SpatialVLAPolicy(ChunkPolicyBase):
         self.checkpoint = checkpoint
         self.pixel_dtype = pixel_dtype
         self.attention = AttentionTemperature(model.vision_attention_modules())
-        self.last_chunks: np.ndarray | None = None  # the latest call's un-normalised (B, 4, 7) chunks, for inspection
-        self.reset()
 
     def new_executor(self) -> ActionEnsembler:
         return ActionEnsembler(horizon=ENSEMBLE_HORIZON, temp=ENSEMBLE_TEMP)
-
-    @property
-    def last_chunk(self) -> np.ndarray | None:
-        return None if self.last_chunks is None else self.last_chunks[0]
 
     def vision_attention_modules(self) -> list[nn.Module]:
         """Every SigLIP self-attention module (ZoeDepth's attention is not part of the vision temperature)."""
@@ -93,12 +89,14 @@ class SpatialVLAPolicy(ChunkPolicyBase):
 
         return generate
 
-    def _predict_chunks(self, observations: Sequence[Observation], methods: Sequence[DecodingMethod]
-                        ) -> ChunkPrediction:
-        """The un-normalised (B, 4, 7) chunks; every 12-token generation decodes (the bins cover every id)."""
+    def predict_chunks(self, observations: Sequence[Observation], methods: Sequence[DecodingMethod] | None = None
+                       ) -> ChunkPrediction:
+        """One batched model call (greedy unless ``methods``): the un-normalised (B, 4, 7) chunks, before
+        ensembling and the env mapping; every 12-token generation decodes (the bins cover every id)."""
+        methods = methods_for(observations, methods)
         ids, traces = MethodBatch(methods).decode(self.token_loop(observations), self.attention)
-        self.last_chunks = np.stack([self.processor.decode_actions(sample)[1] for sample in ids])
-        return ChunkPrediction(self.last_chunks, traces, [False] * len(ids))
+        chunks = np.stack([self.processor.decode_actions(sample)[1] for sample in ids])
+        return ChunkPrediction(chunks, traces, [False] * len(ids), ids)
 
 
 def check_compatible(config: SpatialVLAConfig, processor: SpatialVLAProcessor) -> None:

@@ -16,7 +16,7 @@ import pandas as pd
 import yaml
 
 from simpler_scale.results.episodes import EPISODE_KEY, GROUP_COLUMNS, ResultsStore
-from simpler_scale.results.folder import CONFIG_FILE, EPISODES_FILE, PARQUET_FILE, STEPS_FOLDER
+from simpler_scale.results.folder import CONFIG_FILE, EPISODES_FILE, PARQUET_FILE, STEPS_FOLDER, UserError
 from simpler_scale.results.steps import read_steps
 
 ALL_TASKS = "all"  # the task label of a table's row pooled over every task
@@ -29,7 +29,7 @@ MIXED_SIMS_WARNING = ("runs on the CPU sim and the GPU sim are different benchma
                       "row is labelled with its sim, and rows of different sims are never pooled")
 
 
-class AnalysisError(ValueError):
+class AnalysisError(UserError, ValueError):
     """Input that cannot be analysed or compared (not a run folder, no finished episode, ambiguous episode keys)."""
 
 

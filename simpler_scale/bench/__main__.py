@@ -3,7 +3,9 @@
 The ``bench_`` prefix (as pytest's ``test_``) keeps a benchmark's module from sharing a name with the module it
 measures (``bench_decoding`` measures ``core.decoding``).
 
-Benchmarks measure side by side in one run and print ratios; they are not tests."""
+Benchmarks measure side by side in one run and print ratios; they are not tests. The dispatch and every benchmark
+end as every command does (``simpler_scale.evaluation.exits.run_command``): an unknown benchmark or a bad option is
+one line ``error: ...`` and exit code 2."""
 
 from __future__ import annotations
 
@@ -14,6 +16,7 @@ import sys
 from pathlib import Path
 
 import simpler_scale.bench as package
+from simpler_scale.evaluation.exits import UsageError, run_command
 
 HELP_FLAGS = ("-h", "--help")
 PREFIX = "bench_"
@@ -41,15 +44,17 @@ def usage(names: dict[str, str]) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else argv
+    return run_command(lambda: _dispatch(sys.argv[1:] if argv is None else argv))
+
+
+def _dispatch(argv: list[str]) -> int | None:
     names = benchmarks()
     if not argv or argv[0] in HELP_FLAGS:
         print(usage(names))
         return 0
     if argv[0] not in names:
-        print(f"error: unknown benchmark {argv[0]!r}; choose from {', '.join(names)}", file=sys.stderr)
-        return 2
-    return importlib.import_module(f"{package.__name__}.{PREFIX}{argv[0]}").main(argv[1:]) or 0
+        raise UsageError(f"unknown benchmark {argv[0]!r}; choose from {', '.join(names)}")
+    return importlib.import_module(f"{package.__name__}.{PREFIX}{argv[0]}").main(argv[1:])
 
 
 if __name__ == "__main__":

@@ -13,7 +13,6 @@ Other processes share the CPU cores: the load average is printed with the number
 
 from __future__ import annotations
 
-import argparse
 import os
 import statistics
 import time
@@ -26,6 +25,7 @@ from envs.batched import ProcessEnvs, make_batched_env
 from envs.tasks import get_task
 from simpler_scale.core.types import Observation
 from simpler_scale.evaluation.config import build_run_method, resolve
+from simpler_scale.evaluation.exits import ArgumentParser
 from simpler_scale.evaluation.plan import EpisodeSpec
 from simpler_scale.evaluation.worker import EpisodeWorker, RunIdentity, policy_settings
 
@@ -124,7 +124,7 @@ def bench_end_to_end(sizes: list[int]) -> None:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="batching", description=__doc__.splitlines()[0])
+    parser = ArgumentParser(prog="batching", description=__doc__.splitlines()[0])
     parser.add_argument("--batch-sizes", default="1,2,4,8", help="comma-separated, the first is the baseline")
     parser.add_argument("--calls", type=int, default=8, help="timed repetitions of the policy comparison")
     parser.add_argument("--env-steps", type=int, default=20)

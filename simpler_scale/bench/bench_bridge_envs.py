@@ -1,8 +1,8 @@
 """Benchmark of the four Bridge envs: make/reset time, steps/s with rendering and where a step's time goes; with
 ``--expert``, the scripted expert's final-step success over N episodes per task.
 
-    python -m simpler_scale.bench.bench_bridge_envs [--tasks spoon,carrot] [--sim-backend cpu] [--render-backend cpu]
-    python -m simpler_scale.bench.bench_bridge_envs --expert [--episodes 0:24|all] [--seed 0]
+    python -m simpler_scale.bench bridge_envs [--tasks spoon,carrot] [--sim-backend cpu] [--render-backend cpu]
+    python -m simpler_scale.bench bridge_envs --expert [--episodes 0:24|all] [--seed 0]
 
 The step split times ManiSkill's internals on the live env: physics is ``scene.step`` (100 substeps at 500 Hz per
 5 Hz control step), rendering is ``_get_obs_sensor_data`` (render + read-back + green screen); the rest is split
@@ -12,8 +12,8 @@ into control (the EE controller's IK in ``agent.set_action``), evaluation (succe
 
 from __future__ import annotations
 
-import argparse
 import contextlib
+import sys
 import time
 from collections import defaultdict
 from collections.abc import Iterator
@@ -24,6 +24,7 @@ from envs import DEFAULT_EPISODES, TASKS, get_task, make_env, parse_episodes
 from envs.bridge import BridgeEnv, maniskill_assets
 from envs.rollout import run_episode
 from policies.scripted import ScriptedExpert
+from simpler_scale.evaluation.exits import ArgumentParser, run_command
 
 
 @contextlib.contextmanager
@@ -129,7 +130,7 @@ def run_expert(task_names: list[str], episodes_text: str, seed: int, sim_backend
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m simpler_scale.bench bridge_envs", description=__doc__.split("\n")[0])
+    parser = ArgumentParser(prog="python -m simpler_scale.bench bridge_envs", description=__doc__.split("\n")[0])
     parser.add_argument("--tasks", default=",".join(TASKS), help="comma-separated task names (default: all four)")
     parser.add_argument("--expert", action="store_true", help="evaluate the scripted expert instead of timing")
     parser.add_argument("--episodes", default=DEFAULT_EPISODES, help="episode ids for --expert: 'start:stop', "
@@ -138,12 +139,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--sim-backend", default="cpu")
     parser.add_argument("--render-backend", default="cpu")
     args = parser.parse_args(argv)
-    try:
-        task_names = [get_task(name.strip()).name for name in args.tasks.split(",") if name.strip()]
-        for name in task_names:
-            parse_episodes(args.episodes, get_task(name))
-    except ValueError as error:  # UnknownTaskError or a bad episode list: a usage error (exit code 2)
-        parser.error(str(error))
+    task_names = [get_task(name.strip()).name for name in args.tasks.split(",") if name.strip()]
+    for name in task_names:  # a bad task or episode list is a TaskSelectionError: exit code 2 before any env
+        parse_episodes(args.episodes, get_task(name))
     if args.expert:
         run_expert(task_names, args.episodes, args.seed, args.sim_backend, args.render_backend)
     else:
@@ -151,4 +149,4 @@ def main(argv: list[str] | None = None) -> None:
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_command(main))

@@ -9,8 +9,8 @@ drift and neighbours' load hit all alike):
 - ``plain``: the floor — the same model calls (image features, prefill, one decode step per token) in a minimal
   loop with the same argmax (``simpler_scale.core.decoding.greedy``) only, plus the same processing and action decoding; no method layer.
 - ``greedy``, ``scale``, ``sampling``, ``topk``, ``topp``, ``two-step``: one model call through the core's method
-  layer (``policy.act`` for SpatialVLA, whose every control step is a call; ``predict_chunks`` of one observation
-  for π0-FAST, whose call serves ``execute_steps`` control steps), with the configs' paper settings.
+  layer (one episode's ``act_batch`` for SpatialVLA, whose every control step is a call; ``predict_chunks`` of one
+  observation for π0-FAST, whose call serves ``execute_steps`` control steps), with the configs' paper settings.
 - ``best-of-N`` for N in ``--best-of`` (default 1, 2, 4, 8, 16): N sampled chunks of the same observation in one
   batched call (the ``sampling`` method, each sample with its own seed) — what verifier-based test-time scaling
   pays before its verifier.
@@ -49,6 +49,7 @@ from simpler_scale.core.methods import DecodingMethod, MethodBatch, build_method
 from simpler_scale.core.types import Observation
 from simpler_scale.core.vocab import VocabSlice
 from simpler_scale.evaluation.config import build_run_method, resolve
+from simpler_scale.evaluation.exits import ArgumentParser, UsageError, run_command
 
 METHODS = ("greedy", "scale", "sampling", "topk", "topp", "two-step")
 SIZES = {"tiny": "tiny", "full": "random-full"}
@@ -88,36 +89,41 @@ class ChooseTimer:
 
 
 class PolicyBench:
-    """The variants' calls on one policy, its token loop's ``choose`` timed by ``timer``."""
+    """The variants' calls on one policy (a ``ChunkBroker``), its predictor's token loop's ``choose`` timed by
+    ``timer``."""
 
     def __init__(self, policy, timer: ChooseTimer):
-        self.policy = policy
-        token_loop = policy.token_loop
-        policy.token_loop = lambda observations: timer.wrap(token_loop(observations))
+        self.policy, self.predictor = policy, policy.predictor
+        token_loop = self.predictor.token_loop
+        self.predictor.token_loop = lambda observations: timer.wrap(token_loop(observations))
         self.generated = 0
 
     def sample_chunks(self, observation: Observation, methods: list[DecodingMethod]) -> None:
-        self.policy.predict_chunks([observation] * len(methods), methods)
+        self.predictor.predict_chunks([observation] * len(methods), methods)
 
 
 class SpatialVLABench(PolicyBench):
-    """One call = one control step: ``act`` (processing, the call, action decoding, ensembling, env mapping)."""
+    """One call = one control step: ``act_batch`` of one episode (processing, the call, action decoding, ensembling,
+    env mapping)."""
+
+    def __init__(self, policy, timer: ChooseTimer):
+        super().__init__(policy, timer)
+        self.ensembler = self.predictor.new_executor()  # the plain loop's own episode
 
     def call(self, observation: Observation, method: DecodingMethod) -> None:
-        self.policy.act(observation, method)
+        self.policy.act_batch([observation], [method])
 
     @torch.inference_mode()
     def plain(self, observation: Observation) -> None:
-        policy, model, processor = self.policy, self.policy.model, self.policy.processor
+        policy, model, processor = self.predictor, self.predictor.model, self.predictor.processor
         pixels = processor.pixel_values(observation.image).to(policy.pixel_dtype)
         logits, state = model.prefill([processor.prompt_ids(observation.instruction)],
                                       model.image_features(pixels, processor.intrinsic))
         ids = [int(greedy(logits)[0])]
         while len(ids) < processor.num_action_tokens:
             ids.append(int(greedy(model.decode_step(ids[-1:], state))[0]))
-        ensembler = policy.executors[0]
-        ensembler.add(processor.decode_actions(ids)[1])
-        to_env_action(ensembler.next_action())
+        self.ensembler.add(processor.decode_actions(ids)[1])
+        to_env_action(self.ensembler.next_action())
         self.generated = len(ids)
 
 
@@ -125,11 +131,11 @@ class Pi0FastBench(PolicyBench):
     """One call = ``predict_chunks`` of one observation (processing, the call, FAST decoding, un-normalisation)."""
 
     def call(self, observation: Observation, method: DecodingMethod) -> None:
-        self.policy.predict_chunks([observation], [method])
+        self.predictor.predict_chunks([observation], [method])
 
     @torch.no_grad()
     def plain(self, observation: Observation) -> None:
-        policy, model = self.policy, self.policy.model
+        policy, model = self.predictor, self.predictor.model
         inputs = policy.prepare(observation)
         prefix = [i for i, valid in zip(inputs.prompt_ids, inputs.prompt_mask, strict=True) if valid]
         if policy.config.prompt_format == "lerobot":
@@ -194,8 +200,8 @@ def observations(count: int, policy: str, seed: int = 0) -> list[Observation]:
 
 
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
-    parser = argparse.ArgumentParser(prog="python -m simpler_scale.bench decoding",
-                                     description=__doc__.splitlines()[0])
+    parser = ArgumentParser(prog="python -m simpler_scale.bench decoding",
+                            description=__doc__.splitlines()[0])
     parser.add_argument("--policy", choices=sorted(BENCHES), required=True)
     parser.add_argument("--size", choices=sorted(SIZES), default="tiny")
     parser.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
@@ -222,21 +228,21 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     args.steps = args.steps if args.steps is not None else (2 if full else 30)
     args.warmup = args.warmup if args.warmup is not None else (1 if full else 2)
     if args.steps < 1 or args.warmup < 0 or (args.tokens is not None and args.tokens < 1):
-        parser.error("--steps and --tokens must be >= 1, --warmup >= 0")
+        raise UsageError("--steps and --tokens must be >= 1, --warmup >= 0")
     unknown = sorted(set(args.methods.split(",")) - set(METHODS))
     if unknown:
-        parser.error(f"--methods: unknown {', '.join(unknown)}; choose from {', '.join(METHODS)}")
+        raise UsageError(f"--methods: unknown {', '.join(unknown)}; choose from {', '.join(METHODS)}")
     args.methods = [name for name in METHODS if name == "greedy" or name in args.methods.split(",")]
     try:
         args.best_of = [int(n) for n in args.best_of.split(",") if n.strip()]
     except ValueError:
-        parser.error(f"--best-of: {args.best_of!r} is not a comma-separated list of integers")
+        raise UsageError(f"--best-of: {args.best_of!r} is not a comma-separated list of integers") from None
     if any(n < 1 for n in args.best_of):
-        parser.error("--best-of: every N must be >= 1")
+        raise UsageError("--best-of: every N must be >= 1")
     if args.tokens is not None and args.policy != "pi0fast":
-        parser.error("--tokens applies to --policy pi0fast only (SpatialVLA always generates 12 tokens)")
+        raise UsageError("--tokens applies to --policy pi0fast only (SpatialVLA always generates 12 tokens)")
     if args.device == "cuda" and not torch.cuda.is_available():
-        parser.error("--device cuda: torch sees no CUDA device here")
+        raise UsageError("--device cuda: torch sees no CUDA device here")
     return args
 
 
@@ -370,4 +376,4 @@ def report(args, figures, build_seconds, build_memory) -> None:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_command(main))

@@ -41,6 +41,7 @@ from simpler_scale.bench import bench_decoding as decoding_bench
 from simpler_scale.core.methods import method_names
 from simpler_scale.core.types import Observation
 from simpler_scale.evaluation.config import build_run_method, resolve
+from simpler_scale.evaluation.exits import ArgumentParser, UsageError, run_command
 from simpler_scale.results.episodes import ResultsStore
 
 RESULT_JSON, RESULT_MARKDOWN = "gpu-check.json", "gpu-check.md"
@@ -72,12 +73,12 @@ def check_preflight(out: Path) -> dict:
     return {"device": torch.cuda.get_device_name(), "render devices": sapien.render.get_device_summary().strip()}
 
 
-def check_gpu_sim(out: Path, episodes: str = "0:16", reference: str = "0:4") -> dict:
+def check_gpu_sim(out: Path, episodes: str = "0:16", cpu_episodes: str = "0:4") -> dict:
     started = time.perf_counter()
     gpu = _run(out / "gpu-sim", "--policy", "scripted", "--tasks", "all", "--episodes", episodes, "--batch-size", "16",
                *GPU_ENV)
     gpu_seconds = time.perf_counter() - started
-    cpu = _run(out / "cpu-sim", "--policy", "scripted", "--tasks", "all", "--episodes", reference, "--batch-size", "8")
+    cpu = _run(out / "cpu-sim", "--policy", "scripted", "--tasks", "all", "--episodes", cpu_episodes, "--batch-size", "8")
     on_gpu, on_cpu = _outcomes(gpu), _outcomes(cpu)
     shared = sorted(set(on_gpu) & set(on_cpu))
     return {"success per task (GPU sim)": {t: float(np.mean([r["success"] for r in gpu if r["task"] == t]))
@@ -105,8 +106,9 @@ def _play(policy, name: str, method: str, stream: list[list[Observation]], seeds
     policy.reset(len(seeds))
     actions, tokens = [], []
     for observations in stream:
-        actions.append(policy.act_batch(observations, methods))
-        tokens.append([[t.token_id for t in trace.tokens] if trace is not None else None for trace in policy.last_traces])
+        output = policy.act_batch(observations, methods)
+        actions.append(output.actions)
+        tokens.append([[t.token_id for t in trace.tokens] if trace is not None else None for trace in output.traces])
     return actions, tokens
 
 
@@ -249,13 +251,13 @@ def _budgets(pairs: list[str]) -> dict[str, float]:
     for pair in pairs:
         name, _, seconds = pair.partition("=")
         if name not in CHECKS or not seconds.replace(".", "", 1).isdigit():
-            raise SystemExit(f"error: --budget takes NAME=SECONDS with NAME one of {', '.join(CHECKS)}; got {pair!r}")
+            raise UsageError(f"--budget takes NAME=SECONDS with NAME one of {', '.join(CHECKS)}; got {pair!r}")
         budgets[name] = float(seconds)
     return budgets
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m simpler_scale.bench gpu", description=__doc__.split("\n")[0])
+    parser = ArgumentParser(prog="python -m simpler_scale.bench gpu", description=__doc__.split("\n")[0])
     parser.add_argument("--out", type=Path, required=True, help="folder for gpu-check.json / .md and the run folders")
     parser.add_argument("--only", default=",".join(CHECKS), help=f"comma-separated checks: {', '.join(CHECKS)}")
     parser.add_argument("--budget", action="append", default=[], metavar="NAME=SECONDS",
@@ -266,8 +268,7 @@ def main(argv: list[str] | None = None) -> int:
     names = [name for name in args.only.split(",") if name]
     unknown = [name for name in names if name not in CHECKS]
     if unknown:
-        print(f"error: unknown check(s) {', '.join(unknown)}; choose from {', '.join(CHECKS)}", file=sys.stderr)
-        return 2
+        raise UsageError(f"unknown check(s) {', '.join(unknown)}; choose from {', '.join(CHECKS)}")
     budgets = _budgets(args.budget)
     if args.result is not None:  # inside one check's subprocess
         args.out.mkdir(parents=True, exist_ok=True)
@@ -289,4 +290,4 @@ def main(argv: list[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    sys.exit(run_command(main))

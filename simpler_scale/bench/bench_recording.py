@@ -1,14 +1,14 @@
 """Cost of the Rerun recording per control step, side by side with the step it records, measured in the same run.
 
-Each step runs the reference step, then ``log_step`` on its 480×640 frame with a 12-token ``StepTrace`` and a
+Each step runs the baseline step, then ``log_step`` on its 480×640 frame with a 12-token ``StepTrace`` and a
 256-patch attention map (``--model-every K`` serves K − 1 of every K steps from an action queue: no trace, no
-attention, as chunking policies do). The reference is a real control step on the carrot task (the untrained tiny
+attention, as chunking policies do). The baseline is a real control step on the carrot task (the untrained tiny
 SpatialVLA's ``act`` + the env's physics and render; ``--no-policy`` uses random actions), or with ``--no-env`` a
 sleep of ``--step-ms`` (a step that leaves the CPU free, as a GPU-bound policy does) on synthetic frames.
 
 Printed: the time the control loop spends inside the recorder (``log_step`` + open + finish, amortised per step), and
 the CPU time of the recorder's worker thread (JPEG encoding + logging, which runs beside the loop), each as a share
-of the mean reference step. On a loaded machine both the step and the recording slow down; the shares stay comparable.
+of the mean baseline step. On a loaded machine both the step and the recording slow down; the shares stay comparable.
 
     python -m simpler_scale.bench recording [--steps 60] [--episodes 3] [--model-every 1] [--no-policy]
                                             [--no-env [--step-ms 50]]
@@ -16,8 +16,8 @@ of the mean reference step. On a loaded machine both the step and the recording 
 
 from __future__ import annotations
 
-import argparse
 import statistics
+import sys
 import tempfile
 import time
 from collections.abc import Callable
@@ -29,6 +29,7 @@ import numpy as np
 import policies
 from envs import get_task, make_env
 from simpler_scale.core.traces import StepTrace, TokenTrace
+from simpler_scale.evaluation.exits import ArgumentParser, run_command
 from simpler_scale.evaluation.recording import (
     HEATMAP_JPEG_QUALITY,
     IMAGE_JPEG_QUALITY,
@@ -55,7 +56,8 @@ def env_stepper(with_policy: bool = True, seed: int = 0) -> tuple[Callable[[], n
             state["observation"], state["steps"] = env.reset(episode_id=0, seed=seed), 0
             if policy is not None:
                 policy.reset()
-        action = policy.act(state["observation"]) if policy is not None else np.r_[rng.normal(0.0, 0.01, 6), 1.0]
+        action = policy.act_batch([state["observation"]]).actions[0] if policy is not None \
+            else np.r_[rng.normal(0.0, 0.01, 6), 1.0]
         state["observation"], _ = env.step(action)
         state["steps"] += 1
         return state["observation"].image
@@ -88,9 +90,9 @@ def step_trace(rng: np.random.Generator) -> StepTrace:
 
 def measure(step: Callable[[], np.ndarray], steps: int, episodes: int, model_every: int,
             folder: Path) -> dict[str, list[float]]:
-    """Times the reference step and every recorder call; episode 0 only warms Rerun up (~0.3 s once per process)."""
+    """Times the baseline step and every recorder call; episode 0 only warms Rerun up (~0.3 s once per process)."""
     rng = np.random.default_rng(0)
-    times: dict[str, list[float]] = {name: [] for name in ("reference step", "log_step with trace + attention",
+    times: dict[str, list[float]] = {name: [] for name in ("baseline step", "log_step with trace + attention",
                                                            "log_step, queued action (no trace)", "open", "finish",
                                                            "worker CPU per step", "file MB")}
     for episode in range(episodes + 1):
@@ -103,7 +105,7 @@ def measure(step: Callable[[], np.ndarray], steps: int, episodes: int, model_eve
         for index in range(steps):
             started = time.perf_counter()
             frame = step()
-            episode_times["reference step"].append(time.perf_counter() - started)
+            episode_times["baseline step"].append(time.perf_counter() - started)
             model_call = index % model_every == 0
             trace = step_trace(rng) if model_call else None
             attention = rng.random(256).astype(np.float32) if model_call else None
@@ -141,12 +143,12 @@ def encoding_times(frame: np.ndarray, repeats: int = 30) -> dict[str, float]:
 
 
 def main(argv: list[str] | None = None) -> None:
-    parser = argparse.ArgumentParser(prog="python -m simpler_scale.bench.bench_recording", description=__doc__.split("\n")[0])
+    parser = ArgumentParser(prog="python -m simpler_scale.bench recording", description=__doc__.split("\n")[0])
     parser.add_argument("--steps", type=int, default=60, help="steps per episode (default 60, the Bridge limit)")
     parser.add_argument("--episodes", type=int, default=3, help="timed episodes after one warm-up (default 3)")
     parser.add_argument("--model-every", type=int, default=1, help="a model call every K steps (default 1)")
     parser.add_argument("--no-policy", action="store_true", help="random actions instead of the tiny SpatialVLA")
-    parser.add_argument("--no-env", action="store_true", help="a sleeping reference step on synthetic frames")
+    parser.add_argument("--no-env", action="store_true", help="a sleeping baseline step on synthetic frames")
     parser.add_argument("--step-ms", type=float, default=50.0, help="the sleeping step's length (default 50)")
     args = parser.parse_args(argv)
 
@@ -159,9 +161,9 @@ def main(argv: list[str] | None = None) -> None:
         close()
 
     ms = 1e3
-    reference = statistics.mean(times["reference step"])
+    baseline = statistics.mean(times["baseline step"])
     calls = [*times["log_step with trace + attention"], *times["log_step, queued action (no trace)"]]
-    in_loop = (sum(calls) + sum(times["open"]) + sum(times["finish"])) / len(times["reference step"])
+    in_loop = (sum(calls) + sum(times["open"]) + sum(times["finish"])) / len(times["baseline step"])
     worker = statistics.mean(times["worker CPU per step"])
     if args.no_env:
         source = f"sleep {args.step_ms:.0f} ms, synthetic frames"
@@ -169,9 +171,9 @@ def main(argv: list[str] | None = None) -> None:
         source = f"carrot task, {'random actions' if args.no_policy else 'tiny SpatialVLA act'} + physics + render"
     print(f"Recording cost per step: {args.episodes} episodes × {args.steps} steps, a model call every "
           f"{args.model_every} step(s), 480×640 frames, {statistics.mean(times['file MB']):.1f} MB per episode; "
-          f"reference step: {source}")
+          f"baseline step: {source}")
     print(f"{'':<46}{'median ms':>10}{'mean ms':>10}")
-    for name in ("reference step", "log_step with trace + attention", "log_step, queued action (no trace)", "open",
+    for name in ("baseline step", "log_step with trace + attention", "log_step, queued action (no trace)", "open",
                  "finish", "worker CPU per step"):
         if times[name]:
             print(f"{name:<46}{statistics.median(times[name]) * ms:>10.2f}{statistics.mean(times[name]) * ms:>10.2f}")
@@ -180,12 +182,12 @@ def main(argv: list[str] | None = None) -> None:
     print()
     print(f"{'':<58}{'ms/step':>9}{'share of step':>15}")
     print(f"{'control loop inside the recorder (log_step + open + finish)':<58}{in_loop * ms:>9.2f}"
-          f"{in_loop / reference:>15.1%}")
-    print(f"{'recorder worker CPU time (beside the loop)':<58}{worker * ms:>9.2f}{worker / reference:>15.1%}")
+          f"{in_loop / baseline:>15.1%}")
+    print(f"{'recorder worker CPU time (beside the loop)':<58}{worker * ms:>9.2f}{worker / baseline:>15.1%}")
     print(f"{'both, as if no core were free for the worker':<58}{(in_loop + worker) * ms:>9.2f}"
-          f"{(in_loop + worker) / reference:>15.1%}")
-    print(f"(share = time / mean reference step of {reference * ms:.1f} ms; goal <= {GOAL_SHARE:.0%})")
+          f"{(in_loop + worker) / baseline:>15.1%}")
+    print(f"(share = time / mean baseline step of {baseline * ms:.1f} ms; goal <= {GOAL_SHARE:.0%})")
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(run_command(main))

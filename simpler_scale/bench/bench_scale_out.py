@@ -10,7 +10,6 @@ The load average is printed with the numbers: neighbours on the same cores lower
 
 from __future__ import annotations
 
-import argparse
 import os
 import tempfile
 import time
@@ -21,6 +20,7 @@ import torch
 from simpler_scale.evaluation.config import config_hash, resolve
 from simpler_scale.evaluation.executors.local import run_in_process
 from simpler_scale.evaluation.executors.queue import Progress, RunJob, plan_work
+from simpler_scale.evaluation.exits import ArgumentParser, UsageError
 from simpler_scale.evaluation.plan import EpisodeSpec
 
 OVERHEAD_GOAL, EFFICIENCY_GOAL = 0.10, 0.8
@@ -58,11 +58,11 @@ def measure(executor: str, workers: int, episodes: int, folder: Path) -> dict[st
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m simpler_scale.bench scale_out", description=__doc__.split("\n")[0])
+    parser = ArgumentParser(prog="python -m simpler_scale.bench scale_out", description=__doc__.split("\n")[0])
     parser.add_argument("--episodes", type=int, default=6, help="episodes per executor (default 6; ≥ 3)")
     args = parser.parse_args(argv)
     if args.episodes < 3:
-        parser.error("--episodes must be >= 3 (2 workers each need a warm-up episode and one measured)")
+        raise UsageError("--episodes must be >= 3 (2 workers each need a warm-up episode and one measured)")
     import ray  # deferred: Ray is heavy and only this bench needs it at the start
 
     torch.set_num_threads(1)  # as each Ray worker (num_cpus=1): the local executor gets one core too

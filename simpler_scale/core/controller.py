@@ -17,6 +17,11 @@ from dataclasses import dataclass
 
 SIGNALS = ("delta", "instant", "sign")
 
+KAPPA, ALPHA, SENSITIVITY = 2.0, 0.8, 0.3
+"""The controller's defaults, the authors' released config: written here only. The decoding methods take them as
+their own defaults (``simpler_scale.core.methods``), and the run config's ``scale`` section is filled from those, so a
+backbone's YAML repeats one only where the backbone differs (π0-FAST's alpha)."""
+
 
 @dataclass(frozen=True)
 class StepSignal:
@@ -31,7 +36,8 @@ class StepSignal:
 class AttentionController:
     """One per episode: call ``reset()`` at the start, read ``gamma`` before a step, ``update()`` after it."""
 
-    def __init__(self, kappa: float = 2.0, alpha: float = 0.8, sensitivity: float = 0.3, signal: str = "delta"):
+    def __init__(self, kappa: float = KAPPA, alpha: float = ALPHA, sensitivity: float = SENSITIVITY,
+                 signal: str = "delta"):
         if kappa < 1.0:
             raise ValueError(f"kappa must be >= 1 (gamma lies in (1/kappa, kappa)), got {kappa}")
         if not 0.0 <= alpha <= 1.0:

@@ -85,18 +85,6 @@ def top_p_logits(logits: torch.Tensor, p: float) -> torch.Tensor:
     return logits.masked_fill(~keep, -torch.inf)
 
 
-def sample_top_k(
-    logits: torch.Tensor, k: int, temperature: float | torch.Tensor = 1.0, generator: Generators = None
-) -> torch.Tensor:
-    return sample_temperature(top_k_logits(logits, k), temperature, generator)
-
-
-def sample_top_p(
-    logits: torch.Tensor, p: float, temperature: float | torch.Tensor = 1.0, generator: Generators = None
-) -> torch.Tensor:
-    return sample_temperature(top_p_logits(logits, p), temperature, generator)
-
-
 def adaptive_temperature(signal: torch.Tensor, base_temperature: float) -> torch.Tensor:
     """SCALE's τ = T0·σ(u) (Eq. 4): near-greedy when certain, up to T0 when uncertain."""
     return base_temperature * torch.sigmoid(signal.float())

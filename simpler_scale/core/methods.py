@@ -25,6 +25,10 @@ run draws exactly the random numbers the sequential run draws; the arithmetic ru
 ``sampled_positions`` (per backbone, e.g. 3 for SpatialVLA, 5 for π0-FAST) is how many leading positions the
 sampling methods draw; later positions are greedy, and the step uncertainty is the mean over those leading
 positions. ``None`` means every position.
+
+Every default of a method parameter is written once, here and in ``controller`` (κ, α, s) and ``uncertainty`` (ε),
+as the classes' keyword defaults; ``method_defaults`` reads them back, and the run configuration
+(``simpler_scale.evaluation.config``) fills its ``decoding``, ``scale`` and ``methods`` sections from it.
 """
 
 from __future__ import annotations
@@ -36,8 +40,9 @@ from typing import Any, ClassVar
 import torch
 
 from simpler_scale.core.attention import AttentionTemperature
-from simpler_scale.core.controller import AttentionController
+from simpler_scale.core.controller import ALPHA, KAPPA, SENSITIVITY, AttentionController
 from simpler_scale.core.decoding import adaptive_temperature, greedy, sample_temperature, top_k_logits, top_p_logits
+from simpler_scale.core.errors import UserError
 from simpler_scale.core.traces import StepTrace, TokenTrace
 from simpler_scale.core.uncertainty import DEFAULT_EPS, NORMALIZED_METRICS, self_uncertainty
 from simpler_scale.core.vocab import VocabSlice
@@ -48,7 +53,9 @@ BatchChooser = Callable[..., list[int]]
 
 
 def one_episode(choose: Chooser) -> BatchChooser:
-    """A one-episode ``choose(position, logits (V,), vocab)`` asked by a batched token loop of one sample."""
+    """A one-episode ``choose(position, logits (V,), vocab)`` asked by a batched token loop of one sample. Used by the
+    policies' tests to drive a token loop with a hand-written chooser (forced ids, the parity against the original
+    models' ``generate``); a run decodes through ``MethodBatch``."""
 
     def choose_batch(positions, logits, vocabs, samples=None, greedy_ids=None):
         if len(logits) != 1:
@@ -58,7 +65,7 @@ def one_episode(choose: Chooser) -> BatchChooser:
     return choose_batch
 
 
-class MethodError(ValueError):
+class MethodError(UserError, ValueError):
     """A method name or parameter that does not exist."""
 
 
@@ -80,9 +87,9 @@ class DecodingMethod:
         *,
         sampled_positions: int | None = None,
         eps: float = DEFAULT_EPS,
-        kappa: float = 2.0,
-        alpha: float = 0.8,
-        sensitivity: float = 0.3,
+        kappa: float = KAPPA,
+        alpha: float = ALPHA,
+        sensitivity: float = SENSITIVITY,
         signal: str = "delta",
     ):
         if sampled_positions is not None and sampled_positions < 1:
@@ -392,16 +399,22 @@ def method_class(name: str) -> type[DecodingMethod]:
     return METHODS[name]
 
 
+def method_defaults(name: str) -> dict[str, Any]:
+    """Every keyword parameter a method takes (its own and the shared ones) with its default, as the signatures of its
+    classes write it (the most derived one's, e.g. top-k's temperature 0.7): the one place each default is written."""
+    defaults: dict[str, Any] = {}
+    for cls in reversed(method_class(name).__mro__):
+        if "__init__" in vars(cls):
+            defaults.update({p: v.default for p, v in inspect.signature(cls.__init__).parameters.items()
+                             if v.kind is inspect.Parameter.KEYWORD_ONLY})
+    if name in ("scale-instant", "scale-sign"):
+        del defaults["signal"]
+    return defaults
+
+
 def method_parameters(name: str) -> set[str]:
     """The keyword parameters a method takes (its own and the shared ones)."""
-    names: set[str] = set()
-    for cls in method_class(name).__mro__:
-        if "__init__" in vars(cls):
-            names |= {p for p, v in inspect.signature(cls.__init__).parameters.items()
-                      if v.kind is inspect.Parameter.KEYWORD_ONLY}
-    if name in ("scale-instant", "scale-sign"):
-        names.discard("signal")
-    return names
+    return set(method_defaults(name))
 
 
 def build_method(name: str, **params: Any) -> DecodingMethod:

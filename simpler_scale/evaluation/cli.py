@@ -1,7 +1,7 @@
-"""How an evaluation command (``run``, ``sweep``) ends, and how it takes, claims and plays its run folders.
+"""How an evaluation command (``run``, ``sweep``) takes, claims and plays its run folders, and its log.
 
-Exit codes as ``evaluation.exits``; every way out keeps the finished episodes, and a re-run of the same command
-resumes.
+It ends through ``evaluation.exits.run_command`` with ``KEPT``: every way out keeps the finished episodes, and a
+re-run of the same command resumes.
 """
 
 from __future__ import annotations
@@ -10,60 +10,21 @@ import contextlib
 import logging
 import os
 import sys
-from collections.abc import Callable
 from pathlib import Path
 
 import envs
-import policies
-from envs.assets import AssetsNotFoundError
-from envs.batched import EnvWorkerError
 from envs.bridge import maniskill_assets
-from policies.checkpoints import CheckpointError
-from simpler_scale.core.methods import MethodError
-from simpler_scale.evaluation.config import ConfigError
-from simpler_scale.evaluation.executors import ExecutorError, execute_jobs
+from simpler_scale.evaluation.executors import execute_jobs
 from simpler_scale.evaluation.executors.local import WorkerHolder
 from simpler_scale.evaluation.executors.queue import RunJob, plan_work
-from simpler_scale.evaluation.exits import (
-    EXIT_FAILED,
-    EXIT_USAGE,
-    Terminated,
-    error_line,
-    interrupted,
-    signals_as_interruptions,
-)
-from simpler_scale.evaluation.grid import SweepError
+from simpler_scale.evaluation.exits import Terminated, signals_as_interruptions
 from simpler_scale.evaluation.run_folder import RunLock, check_compatible, claim, covered_plan
-from simpler_scale.results.folder import FolderError, prepare_folder
+from simpler_scale.results.folder import prepare_folder
 
 log = logging.getLogger("simpler_scale")
 
-
-class UsageError(Exception):
-    """A mistake in the command line: reported in one message, exit code 2."""
-
-
-USER_ERRORS = (UsageError, ConfigError, MethodError, FolderError, CheckpointError, policies.PolicyOptionError,
-               AssetsNotFoundError, SweepError)
-"""A user's mistake (a setting, a folder, a checkpoint, an option, the assets): exit code 2, one line."""
-
-FAILURES = (ExecutorError, EnvWorkerError)
-"""A run that could not finish though its input is right: exit code 1, the finished episodes are kept."""
-
-
-def run_command(body: Callable[[], int]) -> int:
-    """Runs a command's ``body`` with its signals as interruptions; maps how it ended to the exit code."""
-    try:
-        with signals_as_interruptions():
-            return body()
-    except USER_ERRORS as error:
-        print(error_line(error), file=sys.stderr)
-        return EXIT_USAGE
-    except FAILURES as error:
-        log.error("%s; finished episodes are saved, re-run the same command to resume", error_line(error))
-        return EXIT_FAILED
-    except KeyboardInterrupt as interruption:
-        return interrupted(interruption, "finished episodes are saved; re-run the same command to resume")
+KEPT = "finished episodes are saved; re-run the same command to resume"
+"""What an interrupted or failed ``run`` or ``sweep`` keeps (``run_command``'s ``what_stays``)."""
 
 
 def run_log_handler(path: Path) -> logging.Handler:

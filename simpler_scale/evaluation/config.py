@@ -1,7 +1,14 @@
-"""Run configuration: ``configs/defaults.yaml`` ← ``configs/<policy>.yaml`` ← ``--config FILE`` ← ``--set key=value``
-← the CLI flags (``build_config``, for ``run``'s command line and for each run of a sweep alike).
+"""Run configuration: the core's method defaults ← ``configs/defaults.yaml`` ← ``configs/<policy>.yaml`` ←
+``--config FILE`` ← ``--set key=value`` ← the CLI flags (``build_config``, for ``run``'s command line and for each run
+of a sweep alike).
 
-Every layer may only set keys the defaults and the backbone's YAML define (free-form: ``policy_options``,
+The method sections (``decoding``, ``scale``, ``methods``) start from the defaults the decoding methods' signatures
+write (``core_defaults``; ``simpler_scale.core.methods``), the one place each is written: a backbone's YAML repeats
+a value only where the backbone differs, and the resolved configuration (a run folder's ``config.yaml``, the hash)
+holds every value. A policy that emits no tokens (the scripted expert) leaves ``largest_vocab_slice`` null and runs
+``greedy`` only; its YAML holds only what the policy reads.
+
+Every layer may only set keys the layers below it define (free-form: ``policy_options``,
 ``checkpoint_aliases``), so a typo is an error that lists the valid keys instead of a silently ignored setting. The
 merged result is validated by the typed models below (ranges included, for every method's parameters whether the
 chosen method uses them or not) before anything is built, and handed on as the same plain dict.
@@ -22,9 +29,18 @@ import torch
 import yaml
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+import policies
 from envs.bridge import backend_problem
 from envs.tasks import get_task, parse_episodes, parse_tasks
-from simpler_scale.core.methods import DecodingMethod, MethodError, build_method, method_class, method_parameters
+from simpler_scale.core.errors import UserError
+from simpler_scale.core.methods import (
+    DecodingMethod,
+    MethodError,
+    build_method,
+    method_class,
+    method_defaults,
+    method_parameters,
+)
 
 FREE_FORM = ("policy_options", "checkpoint_aliases")
 """Sections whose keys belong to a policy adapter and are validated by it, not here."""
@@ -44,7 +60,7 @@ DEVICE_PATTERN = r"^(cpu|cuda(:\d+)?)$"
 ENV_BACKENDS = ("cpu", "gpu", "cuda")
 
 
-class ConfigError(ValueError):
+class ConfigError(UserError, ValueError):
     """A configuration a user wrote that cannot be run; the message lists the valid choices."""
 
 
@@ -112,7 +128,7 @@ class RunConfig(_Section):
     checkpoint: str | None = _field("a folder, hub id, alias or 'tiny'")
     checkpoint_aliases: dict[str, str] = _field("a mapping of alias to checkpoint")
     policy_options: dict[str, Any] = _field("a mapping of the policy's load options")
-    largest_vocab_slice: Integer | None = _field("an integer >= 1 or null (no tokens)", ge=1)
+    largest_vocab_slice: Integer | None = _field("an integer >= 1 or null (the policy emits no tokens)", ge=1)
     tasks: list[str] = _field("comma-separated task names or env ids, each once, or 'all'")
     episodes: str = _field("'start:stop', 'a,b,c' or 'all'")
     seeds: list[Integer] = _field("unique integers >= 0, e.g. 0 or 0,1,2")
@@ -186,6 +202,18 @@ class RunConfig(_Section):
         return self
 
 
+def core_defaults() -> dict[str, dict[str, Any]]:
+    """The method sections at the defaults the core writes (``method_defaults``): ``decoding`` and ``scale`` hold the
+    shared parameters (``T0`` as SCALE's), ``methods.<name>`` each baseline's own; the keys are the settings models'."""
+
+    def section(model: type[BaseModel], method: str) -> dict[str, Any]:
+        defaults = method_defaults(method)
+        return {key: defaults[key] for key in model.model_fields}
+
+    return {"decoding": section(DecodingSettings, "greedy"), "scale": section(ScaleSettings, "scale"),
+            "methods": {name: section(field.annotation, name) for name, field in MethodsSettings.model_fields.items()}}
+
+
 class _Problem(ValueError):
     """A cross-field problem, raised from a model validator with the key it is about."""
 
@@ -249,20 +277,31 @@ def available_policies() -> list[str]:
     return sorted(p.stem for p in Path(str(resources.files("configs"))).glob("*.yaml") if p.stem != "defaults")
 
 
-def _read_yaml(path: Path) -> dict[str, Any]:
+def read_yaml_mapping(path: Path, what: str = "config file", error: type[Exception] = ConfigError,
+                      keys: str = "at the top level") -> dict[str, Any]:
+    """The mapping a YAML file holds (an empty file: {}); otherwise ``error`` with one line naming the file as
+    ``what`` and its problem (missing, a folder, unreadable, not YAML, not a mapping ``keys``)."""
+    where = f"{what} {str(path)!r}"
     try:
-        data = yaml.safe_load(path.read_text()) or {}
+        data = yaml.safe_load(Path(path).read_text()) or {}
     except FileNotFoundError:
-        raise ConfigError(f"config file {str(path)!r} does not exist") from None
+        raise error(f"{where} does not exist") from None
     except IsADirectoryError:
-        raise ConfigError(f"config file {str(path)!r} is a folder; pass a YAML file") from None
-    except (OSError, UnicodeDecodeError) as error:
-        raise ConfigError(f"config file {str(path)!r} cannot be read: {error}") from None
-    except yaml.YAMLError as error:
-        raise ConfigError(f"config file {str(path)!r} is not valid YAML: {' '.join(str(error).split())}") from None
+        raise error(f"{where} is a folder; pass a YAML file") from None
+    except (OSError, UnicodeDecodeError) as problem:
+        raise error(f"{where} cannot be read: {problem}") from None
+    except yaml.YAMLError as problem:
+        raise error(f"{where} is not valid YAML: {' '.join(str(problem).split())}") from None
     if not isinstance(data, dict):
-        raise ConfigError(f"config file {str(path)!r} must hold a mapping at the top level")
+        raise error(f"{where} must hold a mapping {keys}")
     return data
+
+
+def _extend(base: dict, layer: dict) -> dict:
+    """A shipped YAML ``layer`` over ``base``: it may add top-level keys (a backbone's ``policy``, ``checkpoint``);
+    a section ``base`` has is merged key by key, refusing keys it does not define."""
+    merged = _merge(base, {key: value for key, value in layer.items() if key in base})
+    return {**merged, **{key: value for key, value in layer.items() if key not in base}}
 
 
 def _merge(base: dict, update: dict, where: str = "") -> dict:
@@ -323,7 +362,7 @@ def resolve(policy: str | None, config_file: str | Path | None = None, overrides
     last."""
     user = {}
     if config_file is not None:
-        user = {k: v for k, v in _read_yaml(Path(config_file)).items() if k not in RUN_RECORD_KEYS}
+        user = {k: v for k, v in read_yaml_mapping(Path(config_file)).items() if k not in RUN_RECORD_KEYS}
         if policy is not None and user.get("policy", policy) != policy:
             raise ConfigError(f"--config {config_file} is for policy {user['policy']!r}, not {policy!r}")
         policy = policy or user.get("policy")
@@ -331,8 +370,8 @@ def resolve(policy: str | None, config_file: str | Path | None = None, overrides
         raise ConfigError("no policy: pass --policy (one of " + ", ".join(available_policies()) + ")")
     if policy not in available_policies():
         raise ConfigError(f"policy = {policy!r}: must be one of {', '.join(available_policies())}")
-    backbone = _read_yaml(_config_file(f"{policy}.yaml"))
-    config = _merge({**_read_yaml(_config_file("defaults.yaml")), **backbone}, user)
+    backbone = read_yaml_mapping(_config_file(f"{policy}.yaml"))
+    config = _merge(_extend(_extend(core_defaults(), read_yaml_mapping(_config_file("defaults.yaml"))), backbone), user)
     for override in overrides:
         config = _merge(config, parse_override(override))
     config = _merge(config, dict(settings or {}))
@@ -364,15 +403,20 @@ def build_run_method(config: dict[str, Any], method: str) -> DecodingMethod:
 def build_config(policy: str | None, config_file: str | Path | None = None, overrides: Iterable[Override] = (),
                  settings: Mapping[str, Any] | None = None) -> dict[str, Any]:
     """The configuration a run plays (``resolve``'s, its checkpoint alias expanded), refused here when it cannot run
-    on any env: no checkpoint to default to, a decoding method for the scripted expert, CUDA where there is none, a
-    method that cannot be built. ``run``'s command line and every run of a sweep are built by this one function."""
+    on any env: no checkpoint to default to, a decoding method for a policy that emits no tokens (the scripted
+    expert: ``largest_vocab_slice`` null), a checkpoint or option the policy refuses by name (``policies.check``), CUDA
+    where there is none, a method that cannot be built. ``run``'s command line and every run of a sweep are built by
+    this one function."""
     config = resolve(policy, config_file, overrides, settings)
     config["checkpoint"] = config["checkpoint_aliases"].get(config["checkpoint"], config["checkpoint"])
     if config["checkpoint"] is None:
         raise ConfigError(f"policy {config['policy']!r} has no official checkpoint to default to; pass --checkpoint "
                           f"with a local folder or hub id, or --checkpoint tiny for the untrained tiny model")
-    if config["policy"] == "scripted" and config["method"] != "greedy":
-        raise ConfigError("the scripted expert takes no decoding method: use --method greedy (the default)")
+    if config["largest_vocab_slice"] is None and config["method"] != "greedy":
+        raise ConfigError(f"policy {config['policy']!r} emits no tokens (largest_vocab_slice = null), so it takes no "
+                          f"decoding method: use --method greedy (the default)")
+    policies.check(config["policy"], config["checkpoint"], device=config["device"], dtype=config["dtype"],
+                   **config["policy_options"])
     _check_cuda(config)
     problem = backend_problem(config["env"]["sim_backend"], config["env"]["render_backend"])
     if problem:

@@ -7,14 +7,14 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-from simpler_scale.evaluation.config import available_policies, build_config, validation_message
+from simpler_scale.core.errors import UserError
+from simpler_scale.evaluation.config import available_policies, build_config, read_yaml_mapping, validation_message
 from simpler_scale.evaluation.executors.queue import RunJob
 
 
-class SweepError(ValueError):
+class SweepError(UserError, ValueError):
     """A sweep file or command line that cannot be run; reported in one message, exit code 2."""
 
 
@@ -79,14 +79,7 @@ def run_folder_name(policy: str, checkpoint: str | None, method: str) -> str:
 
 
 def load_sweep(path: Path) -> SweepFile:
-    try:
-        data = yaml.safe_load(Path(path).read_text())
-    except FileNotFoundError:
-        raise SweepError(f"sweep file {str(path)!r} does not exist") from None
-    except yaml.YAMLError as error:
-        raise SweepError(f"sweep file {str(path)!r} is not valid YAML: {error}") from None
-    if not isinstance(data, dict):
-        raise SweepError(f"sweep file {str(path)!r} must hold a mapping (name, tasks, episodes, seeds, set, runs)")
+    data = read_yaml_mapping(path, "sweep file", SweepError, "(name, tasks, episodes, seeds, set, runs)")
     try:
         return SweepFile.model_validate(data)
     except ValidationError as error:

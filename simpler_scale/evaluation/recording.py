@@ -22,7 +22,6 @@ import socket
 import threading
 import time
 import uuid
-from collections import defaultdict
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,7 +32,6 @@ import cv2
 import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
-from rerun.chunk import RrdReader
 
 from simpler_scale.core.types import ACTION_COMPONENTS
 
@@ -313,14 +311,3 @@ class EpisodeRecorder:
         ``.partial`` name: only a finished episode's recording is an ``.rrd``; a resumed run records it again."""
         if not self.finished:
             self._close({"status": "interrupted", "error": repr(exc) if exc is not None else "not finished"})
-
-def read_entities(path: Path | str) -> dict[str, list[dict[str, Any]]]:
-    """Reads a recording back with Rerun's own reader: entity path (no leading /) → its rows as {column: value},
-    sorted by ``step`` (static rows, whose step is None, first). For tests and analysis scripts."""
-    rows: dict[str, list[dict[str, Any]]] = defaultdict(list)
-    for chunk in RrdReader(Path(path)).stream():
-        batch = chunk.to_record_batch().to_pydict()
-        for index in range(chunk.num_rows):
-            rows[chunk.entity_path.lstrip("/")].append({name: values[index] for name, values in batch.items()})
-    return {entity: sorted(values, key=lambda r: (r.get("step") is not None, r.get("step") or 0))
-            for entity, values in rows.items()}

@@ -1,5 +1,7 @@
 """The episode worker: one policy replica and its envs, playing batches of ``EpisodeSpec``s in lock-step.
 
+Each control step is one ``Policy.act_batch``, whose ``StepOutput`` (actions, traces, decode failures) is all the
+worker reads of the policy; an episode's outcome columns are ``envs.rollout.episode_outcome`` of its steps' infos.
 Each episode is decided by its spec alone (its method's generator is seeded from the spec, its uncertainty history
 is its own; see ``evaluation.plan``). Only the driver writes results: an ``EpisodeWorker`` returns
 ``EpisodeResult``s and the driver appends their rows to the run's ``ResultsStore`` (``executors``).
@@ -19,6 +21,8 @@ import numpy as np
 
 import policies
 from envs.batched import make_batched_env
+from envs.bridge import StepInfo
+from envs.rollout import EpisodeOutcome, episode_outcome
 from simpler_scale.core.attention import AttentionMapCapture
 from simpler_scale.core.traces import StepRecord, episode_statistics
 from simpler_scale.evaluation.config import build_run_method
@@ -63,24 +67,24 @@ class _Episode:
     spec: EpisodeSpec
     recorder: EpisodeRecorder | None
     policy_seconds: float = 0.0
+    decode_failures: int = 0  # model calls whose tokens decoded to no action (zeros ran)
     steps: list[StepRecord] = field(default_factory=list)
+    infos: list[StepInfo] = field(default_factory=list)  # the env's, one per step
 
-    def row(self, identity: RunIdentity, sim_seconds: float, decode_failures: int) -> dict[str, Any]:
-        infos = [s.info for s in self.steps]
-        last = infos[-1]
+    def row(self, identity: RunIdentity, outcome: EpisodeOutcome) -> dict[str, Any]:
         return {
             **asdict(identity),
             "task": self.spec.task,
             "episode_id": self.spec.episode_id,
             "seed": self.spec.seed,
-            "success": bool(last["success"]),
-            "first_success_step": next((s.step for s in self.steps if s.info["success"]), None),
-            "any_grasped": bool(last["is_src_obj_grasped"]),
-            "any_consecutive_grasp": bool(last["consecutive_grasp"]),
-            "steps": len(self.steps),
+            "success": outcome.success,
+            "first_success_step": outcome.first_success_step,
+            "any_grasped": outcome.any_grasped,
+            "any_consecutive_grasp": outcome.any_consecutive_grasp,
+            "steps": outcome.steps,
             **episode_statistics(self.steps),
-            "decode_failures": decode_failures,
-            "sim_seconds": sim_seconds,
+            "decode_failures": self.decode_failures,
+            "sim_seconds": outcome.sim_seconds,
             "policy_seconds": self.policy_seconds,
             "record_seconds": self.recorder.seconds if self.recorder is not None else 0.0,
             "finished_at": datetime.now(UTC).isoformat(timespec="seconds"),
@@ -132,13 +136,15 @@ class EpisodeWorker:
                 stack.enter_context(capture)
             for step in range(env.task.max_steps):
                 started = time.perf_counter()
-                actions = np.asarray(policy.act_batch(observations, methods), dtype=np.float64)
-                traces = list(policy.last_traces)
+                output = policy.act_batch(observations, methods)
                 share = (time.perf_counter() - started) / len(specs)
+                actions, traces = np.asarray(output.actions, dtype=np.float64), output.traces
                 next_observations, infos = env.step(actions)
                 called = [b for b, trace in enumerate(traces) if trace is not None]  # the vision batch's rows
                 for b, episode in enumerate(episodes):
                     episode.policy_seconds += share
+                    episode.decode_failures += output.decode_failed[b]
+                    episode.infos.append(infos[b])
                     record_ = StepRecord(step, traces[b], actions[b], asdict(infos[b]))
                     episode.steps.append(record_)
                     if episode.recorder is not None:
@@ -148,11 +154,11 @@ class EpisodeWorker:
                                                   record_.info)
                 observations = next_observations
             sim_seconds = env.sim_seconds()
-            failures = policy.decode_failures
-            rows = [e.row(identity, sim_seconds[b], failures[b]) for b, e in enumerate(episodes)]
-            for episode, row in zip(episodes, rows, strict=True):
+            outcomes = [episode_outcome(e.infos, sim_seconds[b]) for b, e in enumerate(episodes)]
+            rows = [e.row(identity, outcome) for e, outcome in zip(episodes, outcomes, strict=True)]
+            for episode, outcome in zip(episodes, outcomes, strict=True):
                 if episode.recorder is not None:
-                    episode.recorder.finish(_outcome(row))
+                    episode.recorder.finish(asdict(outcome))
         return [EpisodeResult(e.spec, row, e.steps) for e, row in zip(episodes, rows, strict=True)]
 
     @staticmethod
@@ -170,9 +176,3 @@ class EpisodeWorker:
         for env in self._envs.values():
             env.close()
         self._envs.clear()
-
-
-def _outcome(row: dict) -> dict:
-    """The episode summary a recording ends with (the fields of ``envs.rollout.EpisodeOutcome``)."""
-    keys = ("success", "first_success_step", "any_grasped", "any_consecutive_grasp", "steps", "sim_seconds")
-    return {key: row[key] for key in keys}

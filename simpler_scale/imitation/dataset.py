@@ -27,6 +27,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
+from simpler_scale.core.errors import UserError
 from simpler_scale.results.folder import write_atomically
 
 FORMAT = "simpler_scale demonstrations v2 (see simpler_scale/imitation/dataset.py)"
@@ -42,7 +43,7 @@ GRIPPER_MASK = [True] * 6 + [False]
 """The gripper openness is already in [0, 1] and is not normalised (as in the Bridge statistics)."""
 
 
-class DatasetError(ValueError):
+class DatasetError(UserError, ValueError):
     """A demonstration folder that cannot be read or extended (exit code 2)."""
 
 
@@ -189,13 +190,6 @@ def _read_shards(folder: Path, columns: list[str] | None = None) -> pa.Table:
     return pa.concat_tables([pq.read_table(path, columns=columns, schema=schema) for path in paths])
 
 
-def read_layouts(folder: Path) -> dict[tuple[str, int], np.ndarray]:
-    """(task, demo) → the (14,) start placement of every demonstration written so far."""
-    table = _read_shards(folder, ["task", "demo", "layout"])
-    return {(task, demo): np.asarray(layout) for task, demo, layout in
-            zip(table["task"].to_pylist(), table["demo"].to_pylist(), table["layout"].to_pylist(), strict=True)}
-
-
 def read_actions(folder: Path) -> np.ndarray:
     """(N, 7) labels of every shard written so far (no images decoded)."""
     table = _read_shards(folder, ["action"])
@@ -207,6 +201,3 @@ def action_statistics(actions: np.ndarray) -> dict:
     return {"q01": np.quantile(actions, 0.01, axis=0).tolist(), "q99": np.quantile(actions, 0.99, axis=0).tolist(),
             "mask": GRIPPER_MASK, "num_frames": len(actions)}
 
-
-def read_statistics(folder: Path) -> dict:
-    return json.loads((Path(folder) / STATISTICS_FILE).read_text())

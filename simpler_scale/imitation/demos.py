@@ -32,8 +32,8 @@ from envs.batched import WORKER_THREADS
 from envs.layouts import sample_layout
 from envs.tasks import TASKS, get_task
 from policies.bridge_io import from_env_action
+from policies.chunking import ChunkBroker
 from policies.scripted.expert import ExpertConfig, ScriptedExpert
-from policies.spatialvla import SpatialVLAPolicy
 from policies.spatialvla import load as load_spatialvla
 from simpler_scale.imitation.dataset import (
     FORMAT,
@@ -84,8 +84,8 @@ where its approach would open the gripper again."""
 
 
 def play_demo(env, task_name: str, demo: int, settings: DemoSettings, driver=None) -> list[dict] | None:
-    """One noisy expert demonstration on a held-out layout, after ``driver``'s turn if given: its rows, or None if
-    it failed."""
+    """One noisy expert demonstration on a held-out layout, after ``driver``'s turn (a one-episode ``Policy``) if
+    given: its rows, or None if it failed."""
     task = get_task(task_name)
     key = (settings.seed, TASK_ORDER.index(task.name), demo)
     layout = sample_layout(task, env.setup_tables(), np.random.default_rng(key))
@@ -103,9 +103,9 @@ def play_demo(env, task_name: str, demo: int, settings: DemoSettings, driver=Non
         if driven and info is not None and info.grasping:  # the policy holds the source: the expert carries it on
             expert.continue_grasp(observation)
             driven = 0
-        label = expert.act_batch([observation])[0]
+        label = expert.act(observation)
         if step < driven and expert.phase in REACHING:
-            executed = driver.act(observation)
+            executed = driver.act_batch([observation]).actions[0]
         else:
             driven = 0  # once the expert has taken over it keeps control
             executed = label.copy()
@@ -144,9 +144,9 @@ def make_shard(folder: Path, task_name: str, shard: int, settings: DemoSettings,
 
 
 @functools.lru_cache(maxsize=1)
-def driver_policy(checkpoint: str) -> SpatialVLAPolicy:
+def driver_policy(checkpoint: str) -> ChunkBroker:
     """A process's driver, loaded once for all its shards."""
-    return load_spatialvla(checkpoint, dtype="float32")
+    return ChunkBroker(load_spatialvla(checkpoint, dtype="float32"))
 
 
 _ENV = {}  # a worker's env, rebuilt when its next shard is of another task

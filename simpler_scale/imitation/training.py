@@ -54,6 +54,7 @@ from policies.spatialvla.tiny import (
     tiny_config_dict,
     tiny_tokenizer,
 )
+from simpler_scale.core.errors import UserError
 from simpler_scale.imitation.dataset import DatasetError, Frames, action_statistics, read_folders
 from simpler_scale.results.folder import write_atomically
 
@@ -115,7 +116,7 @@ class TrainSettings:
     action_rows: float = 0.0  # length scale of the action tokens' smooth initial rows (smooth_action_rows); 0: random
 
 
-class TrainingError(ValueError):
+class TrainingError(UserError, ValueError):
     """Settings or folders training cannot use (exit code 2)."""
 
 

@@ -12,6 +12,8 @@ import threading
 from collections.abc import Callable
 from pathlib import Path
 
+from simpler_scale.core.errors import UserError  # also the base of analysis's errors: analysis reads results only
+
 EPISODES_FILE = "episodes.jsonl"
 PARQUET_FILE = "episodes.parquet"
 SUMMARY_MARKDOWN = "summary.md"
@@ -21,7 +23,7 @@ CONFIG_FILE = "config.yaml"  # the resolved configuration, written by the evalua
 PROBE_FILE = ".simpler-scale-write-test"
 
 
-class FolderError(ValueError):
+class FolderError(UserError, ValueError):
     """An output folder that cannot be used (exit code 2); the message names it and what to do."""
 
 

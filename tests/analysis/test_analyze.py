@@ -167,8 +167,8 @@ def test_usage_errors_exit_2_with_one_message(tmp_path, capsys):
 @pytest.mark.sim
 @pytest.mark.slow
 def test_the_readme_run_writes_its_steps_and_analyzes(demo_run, tmp_path):
-    """The README's job end to end (the session's ``demo_run``: reference SpatialVLA, SCALE, carrot episodes 0, 1),
-    then the analysis."""
+    """The README's job end to end (the session's ``demo_run``: the Quickstart, imitation-carrot + SCALE on two carrot
+    episodes), then the analysis."""
     run, out = demo_run, tmp_path / "analysis"
     steps, episodes = pd.read_parquet(run / "steps.parquet"), pd.read_parquet(run / "episodes.parquet")
     assert len(steps) == 120 and not steps.duplicated(["task", "episode_id", "seed", "step"]).any()

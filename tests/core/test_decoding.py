@@ -10,10 +10,19 @@ from simpler_scale.core.decoding import (
     adaptive_temperature,
     greedy,
     sample_temperature,
-    sample_top_k,
-    sample_top_p,
+    top_k_logits,
     top_p_logits,
 )
+
+
+def sample_top_k(logits, k, temperature=1.0, generator=None):
+    """Top-k sampling as ``TopKSampling`` composes it: the k best kept, then a draw at ``temperature``."""
+    return sample_temperature(top_k_logits(logits, k), temperature, generator)
+
+
+def sample_top_p(logits, p, temperature=1.0, generator=None):
+    """Nucleus sampling as ``TopPSampling`` composes it."""
+    return sample_temperature(top_p_logits(logits, p), temperature, generator)
 
 
 def draws(sampler, n=4000, seed=0):

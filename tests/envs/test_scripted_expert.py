@@ -1,5 +1,5 @@
 """The privileged scripted expert: its Policy surface, its grasp geometry, and real episodes it solves in each task
-(the full 4 × 24 figure is a benchmark: python -m simpler_scale.bench.bench_bridge_envs --expert)."""
+(the full 4 × 24 figure is a benchmark: python -m simpler_scale.bench bridge_envs --expert)."""
 
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ from envs import TASKS
 from envs.rollout import run_episode
 from policies.scripted import ScriptedExpert, load
 from policies.scripted.expert import TOP_DOWN, _Scene
-from simpler_scale.core.policy import Policy
+from simpler_scale.core.policy import Policy, StepOutput
 from simpler_scale.core.types import Observation
 from tests.conftest import REPO
 
@@ -36,8 +36,12 @@ def _observation(source_yaw: float, extents=(0.115, 0.032, 0.038), extras: dict 
 def test_load_gives_a_policy_without_weights():
     expert = policies.load("scripted")
     assert isinstance(expert, Policy)
-    assert (expert.name, expert.checkpoint, expert.last_trace) == ("scripted", "privileged", None)
+    assert (expert.name, expert.checkpoint) == ("scripted", "privileged")
     assert expert.vision_attention_modules() == []
+    expert.reset(2)
+    step = expert.act_batch([_observation(0.0), _observation(0.5)])
+    assert isinstance(step, StepOutput) and step.actions.shape == (2, 7)
+    assert step.traces == [None, None] and step.decode_failed == [False, False]  # it never calls a model
     with pytest.raises(ValueError, match="no checkpoint"):
         load("some/folder")
 

@@ -11,6 +11,7 @@ import torch
 
 from simpler_scale.bench import bench_gpu
 from simpler_scale.bench.__main__ import benchmarks
+from simpler_scale.bench.__main__ import main as bench_main
 
 
 def test_without_cuda_it_lists_the_checks_and_exits_0(monkeypatch, tmp_path, capsys):
@@ -32,8 +33,11 @@ def test_the_command_line_without_cuda(tmp_path):
 
 
 def test_bad_arguments_exit_2(tmp_path, capsys):
-    assert bench_gpu.main(["--out", str(tmp_path), "--only", "nope"]) == 2
-    assert "unknown check(s) nope" in capsys.readouterr().err
+    for arguments, message in ((["--only", "nope"], "unknown check(s) nope"),
+                               (["--budget", "ray=soon"], "--budget takes NAME=SECONDS")):
+        assert bench_main(["gpu", "--out", str(tmp_path), *arguments]) == 2
+        stderr = capsys.readouterr().err
+        assert stderr.startswith("error: ") and message in stderr and stderr.count("\n") == 1
 
 
 def test_an_overrun_and_a_failure_are_reported_and_the_next_check_runs(tmp_path):

@@ -4,7 +4,19 @@ from __future__ import annotations
 
 import copy
 
-from simpler_scale.evaluation.config import DECISIVE_KEYS, METHOD_SECTIONS, RunConfig, build_config, config_hash
+import pytest
+import yaml
+
+from simpler_scale.evaluation.config import (
+    DECISIVE_KEYS,
+    METHOD_SECTIONS,
+    ConfigError,
+    RunConfig,
+    _config_file,
+    build_config,
+    config_hash,
+    core_defaults,
+)
 
 
 def _hash(config: dict) -> str:
@@ -39,3 +51,40 @@ def test_shorter_episodes_are_another_run_and_full_ones_hash_as_before_the_setti
     older = {**base, "env": {k: v for k, v in base["env"].items() if k != "max_steps"}}
     assert _hash(older) == _hash(base)
     assert _hash(build_config("spatialvla", overrides=["env.max_steps=20"], settings={"checkpoint": "tiny"})) != _hash(base)
+
+
+@pytest.mark.parametrize(("policy", "method", "expected"), [
+    ("spatialvla", "scale", "a3b23b957a43"), ("spatialvla", "topk", "1454a5a566c1"),
+    ("pi0fast", "scale", "25660f78b149"), ("scripted", "greedy", "ef02009b465d")])
+def test_the_hash_of_a_shipped_configuration_stays_what_it_was(policy, method, expected):
+    """Pinned from before the method defaults moved from the YAMLs into the core: the folders of older runs resume."""
+    checkpoint = {"checkpoint": "tiny"} if policy == "pi0fast" else {}  # pi0fast has no default to hash
+    config = build_config(policy, settings={"method": method, **checkpoint})
+    assert config_hash(config, method, config["checkpoint"]) == expected
+
+
+def test_each_method_default_is_written_once_and_a_backbone_yaml_repeats_only_what_differs():
+    core = core_defaults()
+    assert core["scale"] == {"T0": 0.3, "alpha": 0.8, "kappa": 2.0, "sensitivity": 0.3}
+    assert core["decoding"] == {"sampled_positions": None, "eps": 1e-12}
+    assert core["methods"] == {"sampling": {"temperature": 1.0}, "topk": {"k": 40, "temperature": 0.7},
+                               "topp": {"p": 0.9, "temperature": 1.0}}
+    assert not set(METHOD_SECTIONS) & set(yaml.safe_load(_config_file("defaults.yaml").read_text()))
+    for policy in ("spatialvla", "pi0fast"):
+        shipped = yaml.safe_load(_config_file(f"{policy}.yaml").read_text())
+        for section in set(METHOD_SECTIONS) & set(shipped):
+            for key, value in shipped[section].items():
+                assert value != core[section][key], f"{policy}.yaml repeats the core's {section}.{key}"
+    resolved = build_config("pi0fast", settings={"checkpoint": "tiny"})
+    assert resolved["scale"] == {**core["scale"], "alpha": 0.66} and resolved["methods"] == core["methods"]
+    assert resolved["decoding"] == {"sampled_positions": 5, "eps": 1e-12}
+
+
+def test_the_scripted_yaml_holds_only_what_the_expert_reads_and_it_runs_greedy_only():
+    shipped = yaml.safe_load(_config_file("scripted.yaml").read_text())
+    assert shipped == {"policy": "scripted", "checkpoint": "privileged"}
+    config = build_config("scripted")
+    assert config["largest_vocab_slice"] is None and config["method"] == "greedy"
+    assert {section: config[section] for section in METHOD_SECTIONS} == core_defaults()
+    with pytest.raises(ConfigError, match=r"'scripted' emits no tokens .* use --method greedy"):
+        build_config("scripted", settings={"method": "scale"})

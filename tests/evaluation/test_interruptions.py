@@ -11,8 +11,13 @@ import numpy as np
 import pytest
 import sapien
 
-from simpler_scale.evaluation.cli import run_command
-from simpler_scale.evaluation.exits import EXIT_INTERRUPTED, EXIT_TERMINATED, Terminated, signals_as_interruptions
+from simpler_scale.evaluation.exits import (
+    EXIT_INTERRUPTED,
+    EXIT_TERMINATED,
+    Terminated,
+    run_command,
+    signals_as_interruptions,
+)
 
 
 class SignalledWhileConverted:

@@ -9,9 +9,9 @@ from types import SimpleNamespace
 
 import pytest
 
-from simpler_scale.evaluation.cli import EXIT_USAGE, run_command
 from simpler_scale.evaluation.executors import ClusterResourceError, ExecutorError, execute_jobs
 from simpler_scale.evaluation.executors.queue import Progress
+from simpler_scale.evaluation.exits import EXIT_USAGE, run_command
 
 ray = pytest.importorskip("ray")
 from simpler_scale.evaluation.executors.ray import RayExecutor, actor_device  # noqa: E402  (after the skip)

@@ -27,10 +27,10 @@ from simpler_scale.evaluation.recording import (
     DEFAULT_VIEWER_URL,
     EpisodeRecorder,
     attention_heatmap,
-    read_entities,
     viewer_url,
 )
 from tests.evaluation.commands import wait_for
+from tests.evaluation.rerun_files import read_entities
 
 STEPS = 9
 MODEL_EVERY = 3  # steps 0, 3, 6 call the model; the others are served from a queue (trace None)

@@ -12,6 +12,7 @@ import pytest
 import yaml
 
 from simpler_scale.run import main
+from tests.conftest import quickstart_arguments
 from tests.evaluation.commands import SHORT_EPISODE, rows, signal_after_first_episode, start, wait_for
 
 pytestmark = pytest.mark.sim
@@ -56,9 +57,9 @@ def test_offline_hub_id_error_says_how_to_continue(tmp_path, monkeypatch):
 def test_end_to_end_results(demo_run):
     frame = pd.read_parquet(demo_run / "episodes.parquet")
     assert list(frame[["task", "episode_id", "seed"]].itertuples(index=False, name=None)) == [
-        ("carrot", 0, 0), ("carrot", 1, 0)]
+        ("carrot", 8, 0), ("carrot", 10, 0)]
     assert (frame["policy"] == "spatialvla").all() and (frame["method"] == "scale").all()
-    assert (frame["checkpoint"] == "reference").all() and frame["success"].dtype == bool
+    assert (frame["checkpoint"] == "imitation-carrot").all() and frame["success"].dtype == bool
     assert (frame["steps"] == 60).all()
     assert (frame["model_calls"] == 60).all()  # SpatialVLA: one model call per control step
     assert frame["u_mean"].notna().all() and (frame["u_max"] >= frame["u_mean"]).all()
@@ -73,11 +74,11 @@ def test_end_to_end_results(demo_run):
 
 
 def test_end_to_end_recordings(demo_run):
-    from simpler_scale.evaluation.recording import read_entities
+    from tests.evaluation.rerun_files import read_entities
 
     files = sorted((demo_run / "recordings").rglob("*.rrd"))
     assert [f.relative_to(demo_run / "recordings").as_posix() for f in files] == [
-        "carrot/episode000_seed0.rrd", "carrot/episode001_seed0.rrd"]
+        "carrot/episode008_seed0.rrd", "carrot/episode010_seed0.rrd"]
     entities = read_entities(files[0])
     for entity in ("camera/image", "camera/attention", "uncertainty/step", "uncertainty/ema", "uncertainty/delta",
                    "gamma", "tau/0", "tau/2", "uncertainty/token/translation_0", "uncertainty/token/rotation_1",
@@ -93,14 +94,14 @@ def test_end_to_end_recordings(demo_run):
 
 def test_rerun_resumes_without_duplicates(demo_run, capsys):
     before = (demo_run / "episodes.jsonl").read_text()
-    assert main(["--policy", "spatialvla", "--checkpoint", "reference", "--method", "scale", "--tasks", "carrot",
-                 "--episodes", "0:2", "--record", "--out", str(demo_run), "--no-progress"]) == 0
+    assert main([*quickstart_arguments(), "--out", str(demo_run), "--no-progress"]) == 0
     assert (demo_run / "episodes.jsonl").read_text() == before
 
 
 def test_other_configuration_in_the_same_folder_is_refused(demo_run, capsys):
-    code = main(["--policy", "spatialvla", "--checkpoint", "reference", "--method", "greedy", "--tasks", "carrot",
-                 "--episodes", "0:2", "--out", str(demo_run), "--no-progress"])
+    arguments = quickstart_arguments()
+    arguments[arguments.index("--method") + 1] = "greedy"
+    code = main([*arguments, "--out", str(demo_run), "--no-progress"])
     assert code == 2
     assert "method: 'scale' → 'greedy'" in capsys.readouterr().err
 

@@ -54,7 +54,7 @@ def write_sweep(tmp_path: Path, data) -> Path:
     ({**GOOD, "set": {"scale.T00": 1}}, "valid keys under scale: T0, alpha, kappa, sensitivity"),
     ({**GOOD, "tasks": ["sponge"]}, "valid tasks: spoon"),
     ({**GOOD, "episodes": "3:1"}, "episodes"),
-    ({**GOOD, "runs": [{"policy": "scripted", "methods": ["scale"]}]}, "the scripted expert takes no decoding method"),
+    ({**GOOD, "runs": [{"policy": "scripted", "methods": ["scale"]}]}, "'scripted' emits no tokens"),
 ])
 def test_bad_sweep_files_exit_2_naming_the_key(tmp_path, capsys, data, expected):
     code = sweep.main([str(write_sweep(tmp_path, data)), "--out", str(tmp_path / "out"), "--no-progress"])
@@ -85,8 +85,6 @@ def test_shipped_sweep_files_are_valid():
     assert (carrot.tasks, carrot.episodes, carrot.seeds) == (["carrot"], "0:24", [0, 1, 2])
     assert [(r.policy, r.checkpoint, r.methods) for r in carrot.runs] == [("spatialvla", "imitation-carrot", [
         "greedy", "sampling", "topk", "topp", "scale", "scale-decoding", "scale-visual"])]
-    reference = grid.load_sweep(REPO / "configs" / "sweeps" / "reference.yaml")
-    assert [r.checkpoint for r in reference.runs] == ["reference", "imitation-zero-shot", "imitation-fine-tuned"]
 
 
 def plan(tmp_path: Path, data: dict) -> list[grid.PlannedRun]:

@@ -7,22 +7,35 @@ import subprocess
 import sys
 
 import numpy as np
+import pyarrow.parquet as pq
 import pytest
 
 from envs.layouts import Layout
+from policies.spatialvla.loading import shipped_folder
+from simpler_scale.demos import checked_driver
 from simpler_scale.demos import main as demos_main
 from simpler_scale.imitation.dataset import (
     META_FILE,
+    SHARDS,
     STATISTICS_FILE,
     DatasetError,
     read_frames,
-    read_layouts,
     shard_path,
 )
 from simpler_scale.imitation.demos import DemoSettings, check_resumable, driver_policy, pending, play_demo
 from tests.imitation.conftest import SETTINGS, refusal
 
 pytestmark = pytest.mark.sim
+
+
+def read_layouts(folder) -> dict[tuple[str, int], np.ndarray]:
+    """(task, demo) → the (14,) start placement of every demonstration in the folder's shards."""
+    layouts = {}
+    for path in sorted((folder / SHARDS).glob("*.parquet")):
+        table = pq.read_table(path, columns=["task", "demo", "layout"]).to_pydict()
+        for task, demo, layout in zip(table["task"], table["demo"], table["layout"], strict=True):
+            layouts[task, demo] = np.asarray(layout)
+    return layouts
 
 
 def test_a_demonstration_is_a_successful_episode_of_consecutive_frames(demo_folder):
@@ -103,8 +116,16 @@ def test_the_command_refuses_bad_settings_in_one_line(tmp_path, demo_folder, cap
     assert not (tmp_path / "d").exists()  # refused before any folder or env is made
 
 
+def test_a_shipped_drivers_name_wins_over_a_same_named_folder(tmp_path, monkeypatch):
+    """As for ``--checkpoint``: the settings record the shipped folder, not a folder of that name in the cwd."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "imitation-carrot").mkdir()
+    assert checked_driver("imitation-carrot", 112) == str(shipped_folder("imitation-carrot").resolve())
+    assert checked_driver(str(shipped_folder("imitation-carrot")), 112) == str(shipped_folder("imitation-carrot"))
+
+
 class RecordedDriver:
-    """The shipped reference checkpoint as the driver, its every action kept to compare with the rows."""
+    """The shipped imitation checkpoint as the driver, its every action kept to compare with the rows."""
 
     def __init__(self):
         self.policy, self.actions = driver_policy("imitation-carrot"), []
@@ -113,9 +134,10 @@ class RecordedDriver:
         self.policy.reset()
         self.actions.clear()
 
-    def act(self, observation):
-        self.actions.append(self.policy.act(observation))
-        return self.actions[-1]
+    def act_batch(self, observations):
+        step = self.policy.act_batch(observations)
+        self.actions.append(step.actions[0])
+        return step
 
 
 def test_a_driver_acts_first_and_the_expert_labels_its_states_then_takes_over(bridge_envs, demo_folder):

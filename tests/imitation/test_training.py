@@ -16,7 +16,8 @@ import pytest
 import torch
 from safetensors.torch import load_file
 
-from policies.spatialvla.loading import REFERENCE_FOLDER, load
+from policies.chunking import ChunkBroker
+from policies.spatialvla.loading import SHIPPED_FOLDER, load
 from policies.spatialvla.processing import ActionStatistics
 from policies.spatialvla.tiny import gaussian_bin_policy
 from simpler_scale.imitation.dataset import (
@@ -70,8 +71,7 @@ def test_training_lowers_the_loss_and_writes_a_checkpoint_that_plays(demo_folder
     assert processor_config["statistics"]["bridge_orig/1.0.0"]["action"] == statistics
     policy = load(out)
     assert policy.processor.image_size == 112 and policy.model.config.num_image_tokens == 64
-    policy.reset(1)
-    action = policy.act_batch([bridge_envs["carrot"].reset(0, seed=0)])[0]
+    action = ChunkBroker(policy).act_batch([bridge_envs["carrot"].reset(0, seed=0)]).actions[0]
     assert action.shape == (7,) and np.all(np.isfinite(action))
 
 
@@ -258,7 +258,7 @@ def test_the_command_fine_tunes_a_shipped_checkpoint_by_name_and_keeps_its_token
     code = train_main(["--init", "imitation-carrot", "--data", str(demo_folder), "--out", str(out), "--steps", "1",
                        "--batch-size", "4", "--no-progress"])
     assert code == 0, capsys.readouterr().err
-    shipped = REFERENCE_FOLDER / "imitation-carrot"
+    shipped = SHIPPED_FOLDER / "imitation-carrot"
     assert json.loads((out / "processor_config.json").read_text()) == json.loads(
         (shipped / "processor_config.json").read_text())
     assert json.loads((out / STATE / "state.json").read_text())["settings"]["init"] == str(shipped)

@@ -246,7 +246,7 @@ def test_a_pi0fast_base_preprocessor_without_features_or_statistics_passes_value
         edit_json(folder / pipeline, base_layout)
     assert json.loads((folder / "config.json").read_text())["normalization_mapping"]["ACTION"] == "MEAN_STD"
     with caplog.at_level(logging.WARNING, logger="policies.pi0fast"):
-        policy = policies.load("pi0fast", str(folder))
+        policy = policies.load("pi0fast", str(folder)).predictor
     warnings = [r.getMessage() for r in caplog.records if "statistics" in r.getMessage()]
     assert len(warnings) == 1 and "has no action statistics" in warnings[0] and len(warnings[0].splitlines()) == 1
     values = torch.tensor([[0.5, -2.0, 3.0, 0.0, 1.0, -1.0, 0.25]])
@@ -261,8 +261,8 @@ def test_lerobot_weight_names_without_the_model_root_load_the_same_tensors(tmp_p
     rewrite_tensors(folder / "model.safetensors", lambda tensors: tensors.update(
         {key.removeprefix("model."): tensors.pop(key) for key in list(tensors)}))
     assert not any(k.startswith("model.") for k in load_file(folder / "model.safetensors"))
-    short = policies.load("pi0fast", str(folder)).model.state_dict()
-    full = policies.load("pi0fast", str(shared_path("fixtures", *PI0FAST.split("/")))).model.state_dict()
+    short = policies.load("pi0fast", str(folder)).predictor.model.state_dict()
+    full = policies.load("pi0fast", str(shared_path("fixtures", *PI0FAST.split("/")))).predictor.model.state_dict()
     assert short.keys() == full.keys() and all(torch.equal(short[k], full[k]) for k in full)
 
 
@@ -271,7 +271,7 @@ def test_bfloat16_keeps_lerobots_float32_modules(tmp_path):
     float32, everything else is bfloat16; the policy still runs."""
     folder = fixture_copy(PI0FAST, tmp_path / "bf16")
     edit_json(folder / "config.json", lambda c: c.update(dtype="bfloat16"))
-    policy = policies.load("pi0fast", str(folder))
+    policy = policies.load("pi0fast", str(folder)).predictor
     dtypes = {name: p.dtype for name, p in policy.model.paligemma.named_parameters()}
     float32 = {name for name, dtype in dtypes.items() if dtype == torch.float32}
     assert float32 and all(("vision_tower" in n or "multi_modal_projector" in n or "layernorm" in n

@@ -16,6 +16,7 @@ import pytest
 import torch
 from PIL import Image
 
+from policies.chunking import ChunkBroker
 from policies.pi0fast import load as load_pi0fast
 from policies.spatialvla import load as load_spatialvla
 from simpler_scale.core.attention import AttentionTemperature
@@ -109,7 +110,7 @@ def test_pi0fast_batched_logits_equal_unbatched():
 def test_pi0fast_queues_and_traces_are_per_episode():
     """A batch of act_batch calls gives each episode the actions and traces of its own run."""
     folder = shared_path("fixtures", "pi0fast-tiny-a", "model")
-    policy = load_pi0fast(str(folder))
+    policy = ChunkBroker(load_pi0fast(str(folder)))
     rng = np.random.default_rng(0)
     observations = [Observation(rng.integers(0, 256, (480, 640, 3), dtype=np.uint8), text, np.zeros(7), 1.0,
                                 rng.normal(size=8).astype(np.float32)) for text in ("pick up the cube", "wipe")]
@@ -125,6 +126,12 @@ def test_pi0fast_queues_and_traces_are_per_episode():
     batched = [policy.act_batch(observations, batch_methods) for _ in range(6)]
     for b, method in enumerate(methods()):
         policy.reset()
-        alone = [policy.act(observations[b], method) for _ in range(6)]
-        np.testing.assert_allclose(np.stack([a[b] for a in batched]), np.stack(alone), atol=1e-5)
+        alone = [policy.act_batch([observations[b]], [method]) for _ in range(6)]
+        np.testing.assert_allclose(np.stack([a.actions[b] for a in batched]), np.stack([a.actions[0] for a in alone]),
+                                   atol=1e-5)
+        assert [a.traces[b] is None for a in batched] == [a.traces[0] is None for a in alone]
+        for together, single in zip(batched, alone, strict=True):
+            if single.traces[0] is not None:
+                assert together.traces[b].gamma == pytest.approx(single.traces[0].gamma, abs=1e-5)
+                assert together.traces[b].u == pytest.approx(single.traces[0].u, abs=1e-5)
         assert batch_methods[b].controller.ema == pytest.approx(method.controller.ema, abs=1e-5)

@@ -1,12 +1,12 @@
-"""Chunk-to-step execution: the ensembler against a hand-computed example, the queue, and the act_batch written
-once on them (a counting stand-in backbone, no model)."""
+"""Chunk-to-step execution: the ensembler against a hand-computed example, the queue, and the ``ChunkBroker`` written
+once on them (a counting stand-in predictor, no model)."""
 
 import numpy as np
 import pytest
 
-from policies.chunking import ActionEnsembler, ActionQueue, ChunkPolicyBase
+from policies.chunking import ActionEnsembler, ActionQueue, ChunkBroker, methods_for
 from simpler_scale.core.methods import Greedy
-from simpler_scale.core.policy import ChunkPolicy, ChunkPrediction
+from simpler_scale.core.policy import ChunkPrediction, ChunkPredictor, Policy, StepOutput
 from simpler_scale.core.traces import StepTrace
 from simpler_scale.core.types import Observation
 
@@ -76,26 +76,29 @@ def test_the_queue_serves_a_chunks_first_steps_then_asks_again():
         ActionQueue(steps=0)
 
 
-class Counting(ChunkPolicyBase):
-    """A backbone whose chunk k of an episode predicts 10k + i (a 7-D Bridge action, gripper open), executed two steps
-    at a time; episode 1's generations never decode."""
+class Counting:
+    """A predictor whose chunk k of an episode predicts 10k + i (a 7-D Bridge action, gripper open), executed two
+    steps at a time; episode 1's generations never decode. It keeps the executors it made, in order."""
 
     name, checkpoint = "counting", "none"
 
     def __init__(self):
         self.calls: list[list[str]] = []
-        self.reset()
+        self.executors: list[ActionQueue] = []
 
     def new_executor(self) -> ActionQueue:
-        return ActionQueue(steps=2)
+        self.executors.append(ActionQueue(steps=2))
+        return self.executors[-1]
 
-    def _predict_chunks(self, observations, methods) -> ChunkPrediction:
+    def predict_chunks(self, observations, methods=None) -> ChunkPrediction:
+        methods = methods_for(observations, methods)
         self.calls.append([o.instruction for o in observations])
         chunks = np.zeros((len(observations), 4, 7))
         chunks[..., 6] = 1.0
         chunks[..., 0] = 10 * len(self.calls) + np.arange(4)
         traces = [StepTrace(gamma=1.0) for _ in observations]
-        return ChunkPrediction(chunks, traces, [o.instruction == "1" for o in observations])
+        return ChunkPrediction(chunks, traces, [o.instruction == "1" for o in observations],
+                               [[] for _ in observations])
 
     def token_loop(self, observations):  # the protocol's; this stand-in has no tokens
         raise NotImplementedError
@@ -109,27 +112,34 @@ def frames(*episodes: int) -> list[Observation]:
 
 
 def test_act_batch_calls_the_model_only_for_the_episodes_whose_executor_needs_a_chunk():
-    policy = Counting()
-    assert isinstance(policy, ChunkPolicy)
+    predictor = Counting()
+    assert isinstance(predictor, ChunkPredictor)
+    policy = ChunkBroker(predictor)
+    assert isinstance(policy, Policy) and (policy.name, policy.checkpoint) == ("counting", "none")
     policy.reset(2)
     first = policy.act_batch(frames(0, 1))
-    assert policy.calls == [["0", "1"]] and all(t is not None for t in policy.last_traces)
-    assert first[:, 0].tolist() == [10.0, 10.0] and first[:, 6].tolist() == [1.0, 1.0]
-    assert policy.act_batch(frames(0, 1))[:, 0].tolist() == [11.0, 11.0]
-    assert policy.calls == [["0", "1"]] and policy.last_traces == [None, None]
-    policy.executors[0].add(np.zeros((4, 7)))  # episode 0 is two steps ahead: only episode 1 calls
-    policy.act_batch(frames(0, 1))
-    assert policy.calls[-1] == ["1"] and policy.last_traces[0] is None and policy.last_traces[1] is not None
-    assert policy.decode_failures == [0, 2]
+    assert isinstance(first, StepOutput) and first.actions.shape == (2, 7) and first.actions.dtype == np.float64
+    assert predictor.calls == [["0", "1"]] and all(t is not None for t in first.traces)
+    assert first.actions[:, 0].tolist() == [10.0, 10.0] and first.actions[:, 6].tolist() == [1.0, 1.0]
+    assert first.decode_failed == [False, True]
+    second = policy.act_batch(frames(0, 1))
+    assert second.actions[:, 0].tolist() == [11.0, 11.0]
+    assert predictor.calls == [["0", "1"]] and second.traces == [None, None] and second.decode_failed == [False] * 2
+    predictor.executors[-2].add(np.zeros((4, 7)))  # episode 0 is two steps ahead: only episode 1 calls
+    third = policy.act_batch(frames(0, 1))
+    assert predictor.calls[-1] == ["1"] and third.traces[0] is None and third.traces[1] is not None
+    assert third.decode_failed == [False, True]
     policy.reset(3)
-    assert policy.decode_failures == [0, 0, 0] and policy.last_traces == [None] * 3
+    assert len(predictor.executors) == 1 + 2 + 3  # one episode at construction, then reset(2) and reset(3)
+    assert all(e.needs_chunk() for e in predictor.executors[3:])
+    assert policy.act_batch(frames(0, 1, 2)).decode_failed == [False, True, False]
 
 
 def test_bad_batches_are_clear_errors():
-    policy = Counting()
+    policy = ChunkBroker(Counting())
     with pytest.raises(ValueError, match=r"2 observations for 1 episodes; call reset\(2\) first"):
         policy.act_batch(frames(0, 1))
     with pytest.raises(ValueError, match="one decoding method per observation: got 2 for 1"):
         policy.act_batch(frames(0), [Greedy(), Greedy()])
     with pytest.raises(ValueError, match="at least one observation"):
-        policy.predict_chunks([])
+        policy.predictor.predict_chunks([])

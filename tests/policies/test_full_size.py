@@ -14,12 +14,13 @@ import policies
 from policies.pi0fast.configuration import TEXT_VARIANTS, VISION_VARIANTS
 from policies.pi0fast.modeling import Pi0FastModel
 from policies.pi0fast.tiny import tiny_config
-from policies.random_weights import META, materialise, parameter_count, parameters_on_meta
+from policies.random_weights import META, materialise, parameters_on_meta
 from policies.spatialvla.configuration import read_config
-from policies.spatialvla.full import published_parameter_count
 from policies.spatialvla.processing import ACTION_TOKEN, IMAGE_TOKEN
 from simpler_scale.bench import bench_decoding
+from simpler_scale.bench.__main__ import main as bench_main
 from tests.conftest import shared_path
+from tests.policies.sizes import parameter_count, published_parameter_count
 
 
 def on_meta(model: torch.nn.Module) -> bool:
@@ -27,14 +28,14 @@ def on_meta(model: torch.nn.Module) -> bool:
 
 
 def test_spatialvla_full_builds_on_meta_with_the_published_parameter_count():
-    policy = policies.load("spatialvla", "random-full", device="meta")
+    policy = policies.load("spatialvla", "random-full", device="meta").predictor
     model, config = policy.model, policy.model.config
     assert on_meta(model)
     # The published index stores spatial_embed_tokens (8194 × 2304) as its own tensor; the port writes those rows
     # into the last rows of embed_tokens, so the module has exactly that many parameters fewer. No buffer is saved.
     spatial_embeddings = config.spatial_token_num * config.text.hidden_size
-    assert published_parameter_count() == 8_055_709_462 // 2 == 4_027_854_731
-    assert parameter_count(model) + spatial_embeddings == published_parameter_count()
+    assert published_parameter_count("spatialvla-4b-224") == 8_055_709_462 // 2 == 4_027_854_731
+    assert parameter_count(model) + spatial_embeddings == published_parameter_count("spatialvla-4b-224")
     assert set(model.state_dict()) == {name for name, _ in model.named_parameters()}
     assert (config.text.num_hidden_layers, config.vision.num_hidden_layers, config.depth.backbone_config.num_hidden_layers
             ) == (26, 27, 24)
@@ -97,7 +98,7 @@ def paligemma_parameters(text, vision, vocab: int) -> int:
 
 
 def test_pi0fast_full_builds_on_meta_at_paligemma_3b_size():
-    policy = policies.load("pi0fast", "random-full", device="meta")
+    policy = policies.load("pi0fast", "random-full", device="meta").predictor
     model = policy.model
     assert on_meta(model)
     assert model.paligemma.lm_head.weight is model.language_model.embed_tokens.weight
@@ -166,7 +167,6 @@ def test_decoding_benchmark_saves_every_variant_side_by_side(tmp_path, policy):
                                        ["--policy", "pi0fast", "--methods", "greedy,beam"],
                                        ["--policy", "pi0fast", "--best-of", "2,x"]])
 def test_decoding_benchmark_refuses_bad_arguments_with_exit_code_2(arguments, capsys):
-    with pytest.raises(SystemExit) as exit_info:
-        bench_decoding.main(arguments)
-    assert exit_info.value.code == 2
-    assert "error:" in capsys.readouterr().err
+    assert bench_main(["decoding", *arguments]) == 2
+    stderr = capsys.readouterr().err
+    assert stderr.startswith("error: ") and stderr.count("\n") == 1

@@ -38,7 +38,7 @@ def test_device_logits_act_as_host_logits(tiny, monkeypatch, method):
     seen: list = []
     monkeypatch.setattr(methods_module, "sample_temperature", _host_only(methods_module.sample_temperature, seen))
     monkeypatch.setattr(methods_module, "self_uncertainty", _host_only(methods_module.self_uncertainty, seen))
-    _on_cuda(monkeypatch, policy.model)
+    _on_cuda(monkeypatch, policy.predictor.model)
     on_device, _, _ = rollout(name, policy, method, seed=3)
     assert seen
     np.testing.assert_array_equal(on_device, on_host)

@@ -34,9 +34,10 @@ def rollout(name, policy, method_name, seed=0, **overrides):
     method.reset(seed)
     actions, traces = [], []
     for observation in observations(STEPS[name]):
-        actions.append(policy.act(observation, method))
-        if policy.last_trace is not None:
-            traces.append(policy.last_trace)
+        step = policy.act_batch([observation], [method])
+        actions.append(step.actions[0])
+        if step.traces[0] is not None:
+            traces.append(step.traces[0])
     return np.array(actions), traces, config["decoding"]["sampled_positions"]
 
 
@@ -94,8 +95,8 @@ def test_scale_decoding_keeps_gamma_one(tiny):
 def test_sampling_methods_stay_in_each_position_slice(tiny, method):
     name, policy = tiny
     _, traces, sampled = rollout(name, policy, method)
-    slices = {"spatialvla": lambda k: policy.processor.action_tokenizer.slice_for(k),
-              "pi0fast": lambda k: policy.fast_slice}[name]
+    slices = {"spatialvla": lambda k: policy.predictor.processor.action_tokenizer.slice_for(k),
+              "pi0fast": lambda k: policy.predictor.fast_slice}[name]
     for trace in traces:
         for token in trace.tokens:
             if token.position < sampled:

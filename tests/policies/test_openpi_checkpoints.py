@@ -23,9 +23,10 @@ from policies.pi0fast.openpi import (
     expected_shapes,
     paligemma_state,
     read_params,
+    write_params,
 )
-from policies.random_weights import parameter_count
 from simpler_scale import convert
+from tests.policies.sizes import parameter_count
 from tests.policies.test_bad_checkpoints import FakeHub
 
 FIXTURE = Path(__file__).parents[1] / "fixtures" / "openpi-tiny" / "checkpoint"
@@ -57,8 +58,6 @@ def test_a_missing_array_is_named_through_the_cli(checkpoint, tmp_path, capsys):
 
 def test_a_wrong_shape_is_named(checkpoint):
     pytest.importorskip("tensorstore")
-    from tests.policies.openpi_trees import write_params  # deferred: it imports the optional tensorstore
-
     leaves = {name: tensor.numpy() for name, tensor in read_params(checkpoint / STEP).items()}
     leaves["PaliGemma/img/head/bias"] = leaves["PaliGemma/img/head/bias"][:-1]
     shutil.rmtree(checkpoint / STEP / "params")

@@ -83,9 +83,9 @@ def test_inputs_match(policy, case, arrays):
 
 def test_greedy_ids_with_kv_cache(policy, case):
     _, inputs, observation = case
-    policy.predict_chunks([observation])
-    assert policy.last_generated == inputs["generated_pg_ids"] == inputs["generated_pg_ids_no_kv_cache"]
-    assert [t.position for t in policy.last_trace.tokens] == list(range(len(inputs["generated_pg_ids"])))
+    prediction = policy.predict_chunks([observation])
+    assert prediction.ids[0] == inputs["generated_pg_ids"] == inputs["generated_pg_ids_no_kv_cache"]
+    assert [t.position for t in prediction.traces[0].tokens] == list(range(len(inputs["generated_pg_ids"])))
 
 
 def test_logits_teacher_forced(policy, case, arrays):
@@ -108,8 +108,9 @@ def test_logits_teacher_forced(policy, case, arrays):
 
 def test_actions_before_and_after_unnormalisation(policy, case):
     _, inputs, observation = case
-    chunk = policy.predict_chunks([observation]).chunks[0]
-    np.testing.assert_allclose(policy.decode_actions(policy.last_generated), inputs["actions_normalized"], rtol=0,
+    prediction = policy.predict_chunks([observation])
+    chunk = prediction.chunks[0]
+    np.testing.assert_allclose(policy.decode_actions(prediction.ids[0]), inputs["actions_normalized"], rtol=0,
                                atol=1e-6)
     np.testing.assert_allclose(chunk, inputs["actions_unnormalized"], rtol=0, atol=1e-6)
     assert chunk.shape == (5, 7)
@@ -127,7 +128,7 @@ def test_detokenize_vectors_with_the_prefix_check_on(policy, reference, caplog):
     without_prefix = reference["detokenize_vectors"][0]["pg_ids"][3:]
     with caplog.at_level(logging.WARNING, logger="policies.pi0fast.policy"):
         np.testing.assert_array_equal(checked.decode_actions(without_prefix), np.zeros((5, 7)))
-    assert checked.missing_prefix == 1 and "no 'Action:' part" in caplog.text
+    assert checked.try_decode_actions(without_prefix) is None and "no 'Action:' part" in caplog.text
 
 
 def test_plain_paligemma_layout_loads_through_the_key_map(tmp_path, folder, policy, reference, case):
@@ -152,9 +153,9 @@ def test_plain_paligemma_layout_loads_through_the_key_map(tmp_path, folder, poli
     ported = load(str(plain), prompt_format="lerobot", relaxed_decoding=True, chunk_size=5, max_decoding_steps=12,
                   state_dim=8)
     assert ported.config.layout == "paligemma"
-    np.testing.assert_allclose(ported.predict_chunks([observation]).chunks[0], inputs["actions_unnormalized"],
-                               rtol=0, atol=1e-6)
-    assert ported.last_generated == inputs["generated_pg_ids"]
+    prediction = ported.predict_chunks([observation])
+    np.testing.assert_allclose(prediction.chunks[0], inputs["actions_unnormalized"], rtol=0, atol=1e-6)
+    assert prediction.ids[0] == inputs["generated_pg_ids"]
 
 
 @pytest.mark.parametrize("edit, message", [

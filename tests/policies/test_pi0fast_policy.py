@@ -11,10 +11,11 @@ from transformers.models.siglip.modeling_siglip import SiglipAttention
 
 import policies
 from policies.checkpoints import CheckpointNotFoundError
+from policies.chunking import ChunkBroker
 from policies.pi0fast import load
 from policies.pi0fast.policy import Pi0FastPolicy
 from simpler_scale.core.methods import build_method, one_episode
-from simpler_scale.core.policy import ChunkPolicy
+from simpler_scale.core.policy import ChunkPredictor
 from simpler_scale.core.types import Observation
 
 
@@ -31,8 +32,8 @@ def observation() -> Observation:
                        gripper_opening=1.0, state=np.array([0.3, 0.01, 0.12, 0.0, 0.05, -0.1, 0.0, 1.0]))
 
 
-def test_tiny_builds_without_files_and_is_a_policy(policy):
-    assert isinstance(policy, ChunkPolicy)
+def test_tiny_builds_without_files_and_is_a_predictor(policy):
+    assert isinstance(policy, ChunkPredictor)
     assert (policy.name, policy.checkpoint) == ("pi0fast", "tiny")
     modules = policy.vision_attention_modules()
     assert len(modules) == policy.model.paligemma.config.vision_config.num_hidden_layers
@@ -50,23 +51,23 @@ def test_fast_slice_is_the_mapped_fast_id_range(policy):
 
 
 def test_act_returns_a_bridge_action_and_requeries_every_four_steps(policy, observation):
-    policy.reset()
+    episode = ChunkBroker(policy)
     calls = []
     for _ in range(9):
-        action = policy.act(observation)
+        action = (step := episode.act_batch([observation])).actions[0]
         assert action.shape == (7,) and np.isfinite(action).all() and action[6] in (-1.0, 1.0)
-        calls.append(policy.last_trace is not None)
+        calls.append(step.traces[0] is not None)
     assert calls == [True, False, False, False, True, False, False, False, True]
 
 
 def test_predict_chunk_is_deterministic_greedy_and_unnormalised(policy, observation):
-    first = policy.predict_chunks([observation]).chunks[0]
-    ids = policy.last_generated
-    again = policy.predict_chunks([observation]).chunks[0]
-    assert first.shape == (5, 7)
-    np.testing.assert_array_equal(first, again)
-    assert policy.last_generated == ids
-    assert all(t.tau is None for t in policy.last_trace.tokens)
+    prediction = policy.predict_chunks([observation])
+    first, ids = prediction.chunks[0], prediction.ids[0]
+    again = policy.predict_chunks([observation])
+    assert first.shape == (5, 7) and prediction.decode_failed == [False]
+    np.testing.assert_array_equal(first, again.chunks[0])
+    assert again.ids[0] == ids
+    assert all(t.tau is None for t in prediction.traces[0].tokens)
     normalized = policy.decode_actions(ids)
     assert not np.allclose(normalized, 0)  # the tiny model emits real FAST tokens
     np.testing.assert_allclose(first, policy.unnormalize(normalized))
@@ -74,16 +75,15 @@ def test_predict_chunk_is_deterministic_greedy_and_unnormalised(policy, observat
 
 def test_scale_samples_only_the_first_five_fast_positions(policy, observation):
     method = build_method("scale", sampled_positions=5, T0=0.3, alpha=0.66)
-    policy.reset()
     for _ in range(3):
-        policy.predict_chunks([observation], [method])
-        tokens = policy.last_trace.tokens
+        trace = policy.predict_chunks([observation], [method]).traces[0]
+        tokens = trace.tokens
         assert len(tokens) > 5 and [t.position for t in tokens] == list(range(len(tokens)))
         assert all(t.tau is not None and t.active and policy.fast_slice.contains(t.token_id) for t in tokens[:5])
         assert all(t.tau is None and not t.active for t in tokens[5:])
         assert all(t.factor == "fast" for t in tokens)
     assert method.controller.steps == 3  # the EMA folds once per model call
-    assert policy.last_trace.ema is not None and policy.last_trace.gamma != 1.0
+    assert trace.ema is not None and trace.gamma != 1.0
 
 
 def test_vision_temperature_applies_inside_generate(policy, observation):
@@ -99,11 +99,11 @@ def test_vision_temperature_applies_inside_generate(policy, observation):
 
     handle = module.register_forward_hook(query_scaling, with_kwargs=True)
     try:
-        policy.predict_chunks([observation], [method])
+        trace = policy.predict_chunks([observation], [method]).traces[0]
     finally:
         handle.remove()
     assert seen == [pytest.approx(1 / 2.0)] and not module.q_proj._forward_hooks
-    assert policy.last_trace.gamma == 2.0
+    assert trace.gamma == 2.0
 
 
 def test_structural_tokens_are_greedy_and_untraced(policy, observation, monkeypatch):
@@ -138,24 +138,27 @@ def test_structural_tokens_are_greedy_and_untraced(policy, observation, monkeypa
                                           for t in (fast, fast + 1)]
 
 
-def test_openpi_format_without_an_action_prefix_decodes_to_zeros_and_counts(observation):
+def test_openpi_format_without_an_action_prefix_decodes_to_zeros_and_fails(observation, caplog):
     openpi = load("tiny", prompt_format="openpi")
     prepared = openpi.prepare(replace(observation, instruction="Put_The Spoon"))
     assert prepared.prompt.startswith("Task: put the spoon, State: ")
-    normalized = openpi.decode_actions([openpi.fast_slice.start, openpi.text.end_id])
+    generated = [openpi.fast_slice.start, openpi.text.end_id]
+    normalized = openpi.decode_actions(generated)
     np.testing.assert_array_equal(normalized, np.zeros((5, 7)))
-    assert openpi.missing_prefix == 1
+    assert openpi.try_decode_actions(generated) is None and "no 'Action:' part" in caplog.text
 
 
-def test_decode_failures_are_counted_per_episode_since_reset(observation):
+def test_decode_failures_are_flagged_per_episode_on_the_calls_that_failed(observation):
     """The untrained tiny model writes no "Action:" part, which the openpi format requires: every call fails."""
     openpi = load("tiny", prompt_format="openpi")
-    openpi.reset(2)
-    for _ in range(5):  # calls at steps 0 and 4
-        openpi.act_batch([observation, replace(observation, instruction="wipe")])
-    assert openpi.decode_failures == [2, 2]
-    openpi.reset()
-    assert openpi.decode_failures == [0]
+    prediction = openpi.predict_chunks([observation])
+    assert prediction.decode_failed == [True]
+    np.testing.assert_array_equal(prediction.chunks[0], openpi.unnormalize(np.zeros((5, 7))))  # the zero chunk
+    episodes = ChunkBroker(openpi)
+    episodes.reset(2)
+    failed = [episodes.act_batch([observation, replace(observation, instruction="wipe")]).decode_failed
+              for _ in range(5)]  # calls at steps 0 and 4
+    assert failed == [[True, True], [False, False], [False, False], [False, False], [True, True]]
 
 
 def test_bad_inputs_are_clear_errors(policy, observation):

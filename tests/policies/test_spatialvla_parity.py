@@ -15,7 +15,7 @@ import pytest
 import torch
 from PIL import Image
 
-from policies.chunking import ActionEnsembler
+from policies.chunking import ActionEnsembler, ChunkBroker
 from policies.spatialvla import SpatialVLAPolicy, load
 from simpler_scale.core.attention import AttentionTemperature
 from simpler_scale.core.methods import one_episode
@@ -140,14 +140,19 @@ def test_ego3d_intermediates_match(fixture):
     np.testing.assert_allclose(embedding.numpy(), ref["in0_ego3d_pos_embed"], atol=1e-5, rtol=1e-5)
 
 
-def test_ensembled_rollout_matches(fixture):
+def test_ensembled_rollout_matches(fixture, monkeypatch):
     policy, ref = fixture.policy, fixture.arrays
+    predictions = []  # every chunk the episode's model calls predicted
+    predict_chunks = policy.predict_chunks
+    monkeypatch.setattr(policy, "predict_chunks", lambda *a: predictions.append(predict_chunks(*a)) or predictions[-1])
+    episode = ChunkBroker(policy)
     ensembler = ActionEnsembler(horizon=4, temp=-0.8)
-    policy.reset()
     for step, expected in enumerate(fixture.summary["rollout"]["steps"]):
         image = np.roll(fixture.image, (3 * step, 5 * step), axis=(0, 1))
-        action = policy.act(Observation(image, INSTRUCTIONS[0], np.zeros(7), 1.0, np.zeros(8)))
-        assert [t.token_id for t in policy.last_trace.tokens] == expected["generated_ids_first12"]
-        assert np.array_equal(policy.last_chunk, ref[f"rollout{step}_raw_actions_4x7"])
-        np.testing.assert_allclose(ensembler.add(policy.last_chunk), ref[f"rollout{step}_ensembled_7"], atol=1e-12)
-        np.testing.assert_allclose(action, ref[f"rollout{step}_env_action_7"], atol=1e-12)
+        output = episode.act_batch([Observation(image, INSTRUCTIONS[0], np.zeros(7), 1.0, np.zeros(8))])
+        chunk = predictions[step].chunks[0]
+        assert [t.token_id for t in output.traces[0].tokens] == expected["generated_ids_first12"]
+        assert np.array_equal(chunk, ref[f"rollout{step}_raw_actions_4x7"])
+        np.testing.assert_allclose(ensembler.add(chunk), ref[f"rollout{step}_ensembled_7"], atol=1e-12)
+        np.testing.assert_allclose(output.actions[0], ref[f"rollout{step}_env_action_7"], atol=1e-12)
+    assert len(predictions) == len(fixture.summary["rollout"]["steps"])  # one model call per control step

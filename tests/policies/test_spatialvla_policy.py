@@ -11,6 +11,7 @@ import torch
 from safetensors.torch import load_file, save_file
 from scipy.optimize import least_squares
 
+from policies.chunking import ChunkBroker
 from policies.spatialvla import load
 from policies.spatialvla.configuration import SpatialVLAConfigError
 from policies.spatialvla.modeling import SOFTCAPPED_ATTENTION, CheckpointMismatchError
@@ -18,7 +19,7 @@ from policies.spatialvla.processing import FACTORS, ROTATION_AXES, TRANSLATION_A
 from policies.spatialvla.tiny import tiny_config_dict, tiny_tokenizer
 from simpler_scale.core.attention import AttentionTemperature
 from simpler_scale.core.methods import build_method, one_episode
-from simpler_scale.core.policy import ChunkPolicy
+from simpler_scale.core.policy import ChunkPredictor, StepOutput
 from simpler_scale.core.types import Observation
 from tests.conftest import shared_path
 
@@ -58,38 +59,42 @@ def recorded(policy, image, gamma=1.0):
 
 
 def test_tiny_builds_offline_and_acts(policy, image):
-    assert isinstance(policy, ChunkPolicy)
+    assert isinstance(policy, ChunkPredictor)
     assert (policy.name, policy.checkpoint) == ("spatialvla", "tiny")
-    policy.reset()
-    action = policy.act(observation(image))
-    assert action.shape == (7,) and np.isfinite(action).all()
-    assert action[6] in (-1.0, 1.0)
-    assert policy.last_chunk.shape == (4, 7) and len(policy.last_trace.tokens) == 12
+    prediction = policy.predict_chunks([observation(image)])
+    assert prediction.chunks.shape == (1, 4, 7) and len(prediction.traces[0].tokens) == 12
+    assert prediction.ids == [[t.token_id for t in prediction.traces[0].tokens]]
+    step = ChunkBroker(policy).act_batch([observation(image)])
+    assert isinstance(step, StepOutput) and step.actions.shape == (1, 7) and np.isfinite(step.actions).all()
+    assert step.actions[0, 6] in (-1.0, 1.0)
+    assert len(step.traces[0].tokens) == 12 and step.decode_failed == [False]
 
 
 def test_every_generation_decodes(policy, image):
-    policy.reset(2)
+    episodes = ChunkBroker(policy)
+    episodes.reset(2)
     for _ in range(2):
-        policy.act_batch([observation(image), observation(np.roll(image, 40, axis=1))])
-    assert policy.decode_failures == [0, 0]
+        step = episodes.act_batch([observation(image), observation(np.roll(image, 40, axis=1))])
+        assert step.decode_failed == [False, False]
 
 
 def test_one_model_call_per_control_step(policy, image, monkeypatch):
     calls = []
     prefill = policy.model.prefill
     monkeypatch.setattr(policy.model, "prefill", lambda *a: calls.append(1) or prefill(*a))
-    policy.reset()
+    episode = ChunkBroker(policy)
     for _ in range(3):
-        policy.act(observation(image), build_method("scale", sampled_positions=3, T0=0.3, alpha=0.8))
+        step = episode.act_batch([observation(image)], [build_method("scale", sampled_positions=3, T0=0.3, alpha=0.8)])
+        assert step.traces[0] is not None
     assert len(calls) == 3
 
 
 def test_reset_starts_a_fresh_ensemble(policy, image):
-    policy.reset()
-    first = policy.act(observation(image))
-    policy.act(observation(np.roll(image, 40, axis=1)))
-    policy.reset()
-    assert np.array_equal(policy.act(observation(image)), first)
+    episode = ChunkBroker(policy)
+    first = episode.act_batch([observation(image)]).actions[0]
+    episode.act_batch([observation(np.roll(image, 40, axis=1))])
+    episode.reset()
+    assert np.array_equal(episode.act_batch([observation(image)]).actions[0], first)
 
 
 def test_tiny_is_deterministic_and_greedy_repeats(policy, image):
@@ -122,8 +127,7 @@ def test_sampled_positions_never_leave_their_slice(policy, image, method_name, p
     sampled = []
     for seed in range(4):
         method.reset(seed)
-        policy.act(observation(image), method)
-        for token in policy.last_trace.tokens:
+        for token in policy.predict_chunks([observation(image)], [method]).traces[0].tokens:
             assert token.factor == FACTORS[token.position % 3]
             if token.active:
                 assert slices[token.position % 3].contains(token.token_id), token
@@ -178,7 +182,7 @@ def test_method_gamma_reaches_the_vision_tower(policy, image):
 def test_tiny_bfloat16(image):
     policy = load("tiny", dtype="bfloat16")
     assert policy.model.dtype == torch.bfloat16
-    action = policy.act(observation(image))
+    action = ChunkBroker(policy).act_batch([observation(image)]).actions[0]
     assert np.isfinite(action).all() and action[6] in (-1.0, 1.0)
 
 

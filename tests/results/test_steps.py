@@ -102,8 +102,8 @@ def real_rollout(name: str, count: int) -> list[StepRecord]:
     policy.reset()
     steps = []
     for t, observation in enumerate(observations(count)):
-        action = policy.act(observation, method)
-        steps.append(StepRecord(t, policy.last_trace, action, info(t)))
+        step = policy.act_batch([observation], [method])
+        steps.append(StepRecord(t, step.traces[0], step.actions[0], info(t)))
     return steps
 
 

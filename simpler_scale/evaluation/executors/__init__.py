@@ -11,6 +11,7 @@ import logging
 
 from tqdm.contrib.logging import logging_redirect_tqdm
 
+from simpler_scale.core.errors import RunFailure
 from simpler_scale.evaluation.config import ConfigError, gpu_needs
 from simpler_scale.evaluation.executors.local import WorkerHolder, run_in_process
 from simpler_scale.evaluation.executors.queue import Progress, RunJob, plan_work
@@ -18,7 +19,7 @@ from simpler_scale.evaluation.executors.queue import Progress, RunJob, plan_work
 log = logging.getLogger("simpler_scale")
 
 
-class ExecutorError(RuntimeError):
+class ExecutorError(RunFailure, RuntimeError):
     """An episode that could not be played (e.g. its worker died more often than the retry bound allows)."""
 
 

@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import ray
 from ray.exceptions import GetTimeoutError, RayActorError, RayTaskError
 
+from simpler_scale.core.errors import RunFailure, UserError
 from simpler_scale.evaluation.executors import ClusterResourceError, ExecutorError
 from simpler_scale.evaluation.executors.local import WorkerHolder
 from simpler_scale.evaluation.executors.queue import Progress, RunJob, WorkItem, replica_key, take_next
@@ -157,8 +158,8 @@ class RayExecutor:
                 idle.append(replacement)
                 self.restarts += 1
                 continue
-            except RayTaskError as error:  # the worker raised: a user error (checkpoint, option) reads as locally
-                if isinstance(error.cause, ValueError):
+            except RayTaskError as error:  # the worker raised: a user error (checkpoint, option) or a failure (a dead
+                if isinstance(error.cause, UserError | RunFailure):  # env worker) ends the command as it would locally
                     raise error.cause from None
                 raise
             for result in results:
