@@ -24,6 +24,7 @@ from simpler_scale.core.policy import ChunkPredictor, Policy
 POLICIES = {
     "spatialvla": "policies.spatialvla",
     "pi0fast": "policies.pi0fast",
+    "openvla": "policies.openvla",
     "scripted": "policies.scripted",
 }
 

@@ -1,6 +1,6 @@
 """Per-model-call policy time of every decoding method, side by side, at the tiny or the full (random-weight) size.
 
-    python -m simpler_scale.bench decoding --policy spatialvla|pi0fast --size tiny|full [--device cpu|cuda]
+    python -m simpler_scale.bench decoding --policy spatialvla|pi0fast|openvla --size tiny|full [--device cpu|cuda]
         [--dtype bfloat16|float32] [--steps N] [--warmup N] [--threads N] [--tokens N] [--save]
 
 Variants, run on the same drifting synthetic observations in interleaved rounds (the order rotates every round, so
@@ -54,7 +54,8 @@ from simpler_scale.evaluation.exits import ArgumentParser, UsageError, run_comma
 METHODS = ("greedy", "scale", "sampling", "topk", "topp", "two-step")
 SIZES = {"tiny": "tiny", "full": "random-full"}
 GOALS = {"greedy/plain": 1.01, "scale/greedy": 1.02, "two-step/greedy": 2.0}
-INSTRUCTION = {"spatialvla": "put carrot on plate", "pi0fast": "put the spoon on the towel"}
+INSTRUCTION = {"spatialvla": "put carrot on plate", "pi0fast": "put the spoon on the towel",
+               "openvla": "put the spoon on the towel"}
 STATE = np.array([0.3, 0.01, 0.12, 0.0, 0.05, -0.1, 0.0, 1.0])
 RESULTS_DIR = Path(__file__).resolve().parents[2] / "benchmarks"
 
@@ -150,7 +151,26 @@ class Pi0FastBench(PolicyBench):
         self.generated = len(ids)
 
 
-BENCHES = {"spatialvla": SpatialVLABench, "pi0fast": Pi0FastBench}
+class OpenVLABench(PolicyBench):
+    """One call = one control step: ``act_batch`` of one episode (processing, the call, action decoding, env
+    mapping; OpenVLA executes each call's one action)."""
+
+    def call(self, observation: Observation, method: DecodingMethod) -> None:
+        self.policy.act_batch([observation], [method])
+
+    @torch.inference_mode()
+    def plain(self, observation: Observation) -> None:
+        model, processor = self.predictor.model, self.predictor.processor
+        logits, state = model.prefill([processor.prompt_ids(observation.instruction)],
+                                      model.image_features(processor.pixel_values(observation.image)))
+        ids = [int(greedy(logits)[0])]
+        while len(ids) < processor.action_dim:
+            ids.append(int(greedy(model.decode_step(ids[-1:], state))[0]))
+        to_env_action(processor.decode_actions(ids)[1])
+        self.generated = len(ids)
+
+
+BENCHES = {"spatialvla": SpatialVLABench, "pi0fast": Pi0FastBench, "openvla": OpenVLABench}
 
 CHOOSE_LAYOUTS = {
     # (vocabulary size, the slices of one call's positions): SpatialVLA's tiny vocabulary ending in its 4096 / 4096 /
@@ -240,7 +260,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     if any(n < 1 for n in args.best_of):
         raise UsageError("--best-of: every N must be >= 1")
     if args.tokens is not None and args.policy != "pi0fast":
-        raise UsageError("--tokens applies to --policy pi0fast only (SpatialVLA always generates 12 tokens)")
+        raise UsageError("--tokens applies to --policy pi0fast only (SpatialVLA always generates 12 tokens, "
+                         "OpenVLA 7)")
     if args.device == "cuda" and not torch.cuda.is_available():
         raise UsageError("--device cuda: torch sees no CUDA device here")
     return args

@@ -114,7 +114,7 @@ def _play(policy, name: str, method: str, stream: list[list[Observation]], seeds
 
 def check_policies(out: Path) -> dict:
     figures: dict = {}
-    for name in ("spatialvla", "pi0fast"):
+    for name in ("spatialvla", "pi0fast", "openvla"):
         steps = 8 if name == "pi0fast" else 2  # π0-FAST calls its model every 4th step
         stream = _observations(8, steps)
         on_cuda = policies.load(name, "tiny", device="cuda", dtype="float32")
@@ -142,7 +142,7 @@ def check_policies(out: Path) -> dict:
 
 def check_full_size(out: Path) -> dict:
     figures: dict = {}
-    for name in ("spatialvla", "pi0fast"):
+    for name in ("spatialvla", "pi0fast", "openvla"):
         text = io.StringIO()
         with contextlib.redirect_stdout(text):
             decoding_bench.main(["--policy", name, "--size", "full", "--device", "cuda", "--dtype", "bfloat16",

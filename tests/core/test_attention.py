@@ -139,3 +139,45 @@ def test_attention_map_matches_eager_weights(pixels, gamma):
     torch.testing.assert_close(capture.latest, expected, atol=1e-6, rtol=1e-5)
     torch.testing.assert_close(capture.latest.sum(-1), torch.ones(2))
     assert len(last._forward_hooks) == hooks_before
+
+
+class FusedQKVAttention(torch.nn.Module):
+    """timm's ``Attention`` in miniature: one ``qkv`` linear ([q, k, v] on the last dim), a float ``scale``, sdpa."""
+
+    def __init__(self, dim: int = 32, heads: int = 2):
+        super().__init__()
+        self.num_heads, self.head_dim = heads, dim // heads
+        self.scale = float(self.head_dim**-0.5)
+        self.qkv = torch.nn.Linear(dim, 3 * dim)
+        self.proj = torch.nn.Linear(dim, dim)
+
+    def forward(self, x):
+        b, n, c = x.shape
+        q, k, v = self.qkv(x).reshape(b, n, 3, self.num_heads, self.head_dim).permute(2, 0, 3, 1, 4).unbind(0)
+        out = torch.nn.functional.scaled_dot_product_attention(q, k, v, scale=self.scale)
+        return self.proj(out.transpose(1, 2).reshape(b, n, c))
+
+
+@torch.no_grad()
+def test_a_fused_qkv_attention_is_tempered_per_sample_and_only_inside_the_call():
+    torch.manual_seed(0)
+    layer = FusedQKVAttention()
+    hidden = torch.randn(3, 16, 32, generator=torch.Generator().manual_seed(2))
+    plain = layer(hidden)
+    gammas = [0.5, 1.0, 2.0]
+    q, k, v = layer.qkv(hidden).reshape(3, 16, 3, 2, 16).permute(2, 0, 3, 1, 4).unbind(0)
+    expected = []
+    for b, gamma in enumerate(gammas):
+        weights = torch.softmax(q[b] @ k[b].transpose(-1, -2) / (16**0.5 * gamma), -1)
+        expected.append(layer.proj((weights @ v[b]).transpose(0, 1).reshape(16, 32)))
+    handle = AttentionTemperature([layer])
+    with handle.applied(gammas):
+        got = layer(hidden)
+        with AttentionMapCapture(layer) as capture:
+            layer(hidden)
+    torch.testing.assert_close(got, torch.stack(expected), atol=1e-5, rtol=1e-5)
+    assert torch.equal(got[1], plain[1])  # γ = 1 in a mixed batch is a multiplication by exactly 1
+    assert capture.latest.shape == (3, 16)
+    assert torch.equal(layer(hidden), plain)  # γ does not outlive its call
+    with pytest.raises(TypeError, match="fused 'qkv'"):
+        AttentionTemperature([torch.nn.Linear(4, 4)])

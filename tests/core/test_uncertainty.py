@@ -16,6 +16,7 @@ from simpler_scale.core.uncertainty import (
     self_certainty_uncertainty,
     self_uncertainty,
 )
+from simpler_scale.core.vocab import VocabSlice
 
 EPS = 1e-12
 
@@ -148,3 +149,20 @@ def test_normalized_metrics_ends():
         assert 0.0 <= measure(one_hot).item() < 1e-6
         values = measure(torch.randn(10, n) * 4)
         assert values.min() >= 0.0 and values.max() <= 1.0
+
+
+@pytest.mark.parametrize("top", [None, 64, 1])
+def test_a_top_k_slice_gives_the_authors_openvla_uncertainty(top):
+    """SCALE's OpenVLA code: softmax over the action ids, the top-K renormalised, Σ p·log(q_high/q_low) over K."""
+    logits = 4 * torch.randn(3, 300, generator=torch.Generator().manual_seed(5))
+    vocab = VocabSlice("action", 40, 296, top=top)
+    k = top or 256
+    probs = torch.softmax(logits[:, 40:296].double(), -1)
+    top_probs, _ = probs.topk(k, -1)
+    p = top_probs / top_probs.sum(-1, keepdim=True)
+    q_low = torch.full((k,), 1e-12, dtype=torch.float64)
+    q_low[0] = 1 - (k - 1) * 1e-12
+    expected = (p * torch.log((1 / k) / q_low)).sum(-1)
+    restricted = vocab.restrict(logits)
+    assert restricted.shape == (3, 256) and int((restricted > -torch.inf).sum(-1)[0]) == k
+    torch.testing.assert_close(self_uncertainty(restricted.double(), 1e-12), expected, atol=1e-9, rtol=1e-9)

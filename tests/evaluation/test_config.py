@@ -70,7 +70,7 @@ def test_each_method_default_is_written_once_and_a_backbone_yaml_repeats_only_wh
     assert core["methods"] == {"sampling": {"temperature": 1.0}, "topk": {"k": 40, "temperature": 0.7},
                                "topp": {"p": 0.9, "temperature": 1.0}}
     assert not set(METHOD_SECTIONS) & set(yaml.safe_load(_config_file("defaults.yaml").read_text()))
-    for policy in ("spatialvla", "pi0fast"):
+    for policy in ("spatialvla", "pi0fast", "openvla"):
         shipped = yaml.safe_load(_config_file(f"{policy}.yaml").read_text())
         for section in set(METHOD_SECTIONS) & set(shipped):
             for key, value in shipped[section].items():

@@ -40,8 +40,8 @@ def write_sweep(tmp_path: Path, data) -> Path:
     ({**GOOD, "rusn": []}, "unknown key 'rusn'; valid keys: name, tasks, episodes, seeds, set, runs"),
     ({**GOOD, "runs": [{"policy": "spatialvla", "method": ["greedy"]}]}, "unknown key 'runs.0.method'"),
     ({k: v for k, v in GOOD.items() if k != "runs"}, "key 'runs' is required"),
-    ({**GOOD, "runs": [{"policy": "openvla", "methods": ["greedy"]}]},
-     "key 'runs.0.policy': unknown policy 'openvla'; choose from pi0fast, scripted, spatialvla"),
+    ({**GOOD, "runs": [{"policy": "octo", "methods": ["greedy"]}]},
+     "key 'runs.0.policy': unknown policy 'octo'; choose from openvla, pi0fast, scripted, spatialvla"),
     ({**GOOD, "seeds": ["a"]}, "key 'seeds.0'"),
     ({**GOOD, "runs": [{"policy": "spatialvla", "methods": []}]}, "key 'runs.0.methods'"),
     ({**GOOD, "runs": [{"policy": "spatialvla", "methods": ["scale", "scale"]}]}, "lists a method twice"),
@@ -76,7 +76,8 @@ def test_shipped_sweep_files_are_valid():
     table3 = grid.load_sweep(REPO / "configs" / "sweeps" / "table3.yaml")
     assert (table3.tasks, table3.episodes, table3.seeds) == ("all", "0:24", [0, 1, 2])
     assert [(r.policy, r.checkpoint) for r in table3.runs] == [
-        ("spatialvla", "zero-shot"), ("spatialvla", "fine-tuned"), ("pi0fast", "HaomingSong/openpi0-fast-bridge-fft")]
+        ("spatialvla", "zero-shot"), ("spatialvla", "fine-tuned"), ("pi0fast", "HaomingSong/openpi0-fast-bridge-fft"),
+        ("openvla", "zero-shot")]
     assert all(r.methods == ["greedy", "sampling", "topk", "topp", "scale"] for r in table3.runs)
     smoke = grid.load_sweep(REPO / "configs" / "sweeps" / "smoke.yaml")
     assert smoke.tasks == ["carrot"] and smoke.episodes == "0:2"

@@ -27,6 +27,9 @@ from policies.checkpoints import (
     CheckpointFileError,
     CheckpointNotFoundError,
 )
+from policies.openvla.configuration import OpenVLAConfigError
+from policies.openvla.modeling import CheckpointMismatchError as OpenVLAMismatchError
+from policies.openvla.processing import OpenVLAProcessorError
 from policies.pi0fast.configuration import Pi0FastConfigError
 from policies.pi0fast.modeling import WeightLoadError
 from policies.spatialvla.configuration import SpatialVLAConfigError
@@ -35,7 +38,7 @@ from policies.spatialvla.processing import SpatialVLAProcessorError
 from simpler_scale.core.types import Observation
 from tests.conftest import shared_path
 
-SPATIALVLA, PI0FAST = "spatialvla-tiny-a", "pi0fast-tiny-a/model"
+SPATIALVLA, PI0FAST, OPENVLA = "spatialvla-tiny-a", "pi0fast-tiny-a/model", "openvla-tiny-a"
 PROJECTOR_BIAS = "multi_modal_projector.linear.bias"
 PI0FAST_NORM = "model.paligemma_with_expert.paligemma.model.language_model.norm.weight"
 
@@ -74,6 +77,15 @@ def shard_index_without_shards(folder: Path) -> None:
     (folder / "model.safetensors").unlink()
     (folder / "model.safetensors.index.json").write_text(json.dumps(
         {"weight_map": {"a": "model-00001-of-00002.safetensors", "b": "model-00002-of-00002.safetensors"}}))
+
+
+def only_remote_code(folder: Path) -> None:
+    """What a repository holding only the authors' remote code and its config looks like: no weights."""
+    for path in folder.iterdir():
+        if path.name != "config.json":
+            path.unlink()
+    (folder / "modeling_prismatic.py").write_text("raise SystemExit('remote code must never run')\n")
+    (folder / "configuration_prismatic.py").write_text("raise SystemExit('remote code must never run')\n")
 
 
 def empty(folder: Path) -> None:
@@ -117,6 +129,22 @@ CASES = [
      SpatialVLAConfigError, r"config\.json: config\.json has model_type None.*use --policy pi0fast"),
     ("SpatialVLA folder given to π0-FAST", "pi0fast", SPATIALVLA, lambda f: None, {},
      Pi0FastConfigError, r"config\.json is neither a LeRobot pi0_fast config .*use --policy spatialvla"),
+    ("OpenVLA index lists absent shards", "openvla", OPENVLA, shard_index_without_shards, {},
+     CheckpointFileError, r"model\.safetensors\.index\.json lists shard\(s\) the folder lacks: model-00001-of-00002"),
+    ("OpenVLA wrong n_action_bins", "openvla", OPENVLA,
+     lambda f: edit_json(f / "config.json", lambda c: c.__setitem__("n_action_bins", 40000)), {},
+     OpenVLAConfigError, r"config\.json: n_action_bins 40000 does not fit the 32000-id vocabulary"),
+    ("OpenVLA unknown norm key", "openvla", OPENVLA, lambda f: None, {"unnorm_key": "nope"},
+     OpenVLAProcessorError, r"dataset_statistics\.json: unknown unnorm_key 'nope'; the checkpoint's norm keys: "
+                            r"bridge_orig, fractal20220817_data"),
+    ("OpenVLA missing and mis-shaped tensors", "openvla", OPENVLA,
+     lambda f: rewrite_tensors(f / "model.safetensors", lambda t: (t.pop("projector.fc3.bias"),
+                                                                   t.__setitem__("projector.fc2.bias", torch.zeros(3)))),
+     {}, OpenVLAMismatchError, r"does not match its OpenVLA config\.json: missing tensors \(1\): projector\.fc3\.bias; "
+                               r"shape mismatches \(1\): projector\.fc2\.bias \(3,\) vs \(\d+,\)"),
+    ("OpenVLA only remote code", "openvla", OPENVLA, only_remote_code, {},
+     CheckpointFileError, r"holds remote code \(configuration_prismatic\.py, modeling_prismatic\.py\) but no "
+                          r"safetensors weights .*remote code is never run"),
     ("π0-FAST truncated weights", "pi0fast", PI0FAST, lambda f: truncate(f / "model.safetensors"), {},
      CheckpointFileError, r"model\.safetensors is truncated"),
     ("π0-FAST mis-shaped tensor", "pi0fast", PI0FAST,
@@ -151,7 +179,7 @@ def test_a_broken_checkpoint_names_the_file_and_what_was_expected(tmp_path, back
     assert str(folder) in str(raised.value)
 
 
-CLI_CASES = ["malformed config.json", "SpatialVLA folder given to π0-FAST", "empty folder"]
+CLI_CASES = ["malformed config.json", "SpatialVLA folder given to π0-FAST", "empty folder", "OpenVLA only remote code"]
 
 
 @pytest.mark.sim  # the CLI imports ManiSkill (for the assets) before it loads the policy
@@ -203,6 +231,16 @@ def test_a_hub_checkpoint_is_validated_from_its_metadata_before_the_weights_are_
     policy = policies.load("spatialvla", "org/spatialvla-tiny")
     assert fake.calls == [("org/spatialvla-tiny", METADATA_FILES), ("org/spatialvla-tiny", WEIGHT_FILES)]
     assert policy.checkpoint == "org/spatialvla-tiny"
+
+
+def test_an_openvla_hub_checkpoint_fetches_metadata_then_safetensors_and_never_code(hub, tmp_path):
+    source = fixture_copy(OPENVLA, tmp_path / "openvla-repo")
+    (source / "modeling_prismatic.py").write_text("raise SystemExit('remote code must never run')\n")
+    fake = hub({"org/openvla-tiny": source})
+    policy = policies.load("openvla", "org/openvla-tiny")
+    assert fake.calls == [("org/openvla-tiny", METADATA_FILES), ("org/openvla-tiny", WEIGHT_FILES)]
+    assert policy.checkpoint == "org/openvla-tiny"
+    assert not list((tmp_path / "hub").rglob("*.py"))
 
 
 def test_a_wrong_hub_repository_fails_before_any_weight_is_downloaded(hub):

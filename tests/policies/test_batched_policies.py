@@ -17,6 +17,7 @@ import torch
 from PIL import Image
 
 from policies.chunking import ChunkBroker
+from policies.openvla import load as load_openvla
 from policies.pi0fast import load as load_pi0fast
 from policies.spatialvla import load as load_spatialvla
 from simpler_scale.core.attention import AttentionTemperature
@@ -104,6 +105,16 @@ def test_pi0fast_batched_logits_equal_unbatched():
               np.array(reference[0]["state_raw"], np.float32) * 0.5]
     observations = [observed(*sample) for sample in zip(frames, instructions, states, strict=True)]
     assert len({sum(policy.prepare(o).prompt_mask) for o in observations}) > 1  # prompts of different lengths
+    assert_batched_call_equals_single_calls(policy, observations)
+
+
+def test_openvla_batched_logits_equal_unbatched():
+    folder = shared_path("fixtures", "openvla-tiny-a")
+    policy = load_openvla(folder)
+    frames = images(np.asarray(Image.open(folder / "obs0.png").convert("RGB")))
+    instructions = ["put carrot on plate", "put the spoon on the towel", "stack the green block on the yellow block"]
+    assert len({len(policy.processor.prompt_ids(t)) for t in instructions}) == 3
+    observations = [observed(*sample) for sample in zip(frames, instructions, strict=True)]
     assert_batched_call_equals_single_calls(policy, observations)
 
 

@@ -27,6 +27,20 @@ def on_meta(model: torch.nn.Module) -> bool:
     return all(parameter.device == META for parameter in model.parameters())
 
 
+def test_openvla_full_builds_on_meta_with_the_published_parameter_count():
+    policy = policies.load("openvla", "random-full", device="meta").predictor
+    model, config = policy.model, policy.model.config
+    assert on_meta(model)
+    assert published_parameter_count("openvla-7b") == 15_082_474_368 // 2 == 7_541_237_184
+    assert parameter_count(model) == published_parameter_count("openvla-7b")
+    assert (config.text.num_hidden_layers, config.text.hidden_size, config.text.rms_norm_eps) == (32, 4096, 1e-6)
+    assert [(v.depth, v.embed_dim) for v in config.vits] == [(24, 1024), (27, 1152)]
+    processor = policy.processor
+    assert processor.tokenizer.token_to_id("\u2581") == 29871 and processor.space_id == 29871
+    assert (processor.action_slice.start, processor.action_slice.stop) == (31744, 32000)
+    assert processor.prompt_ids("put carrot on plate").tolist()[-1] == 29871
+
+
 def test_spatialvla_full_builds_on_meta_with_the_published_parameter_count():
     policy = policies.load("spatialvla", "random-full", device="meta").predictor
     model, config = policy.model, policy.model.config
@@ -143,7 +157,7 @@ def test_materialise_is_deterministic_per_seed():
     assert not torch.equal(first.state_dict()[weight], other.state_dict()[weight])
 
 
-@pytest.mark.parametrize("policy", ["spatialvla", "pi0fast"])
+@pytest.mark.parametrize("policy", ["spatialvla", "pi0fast", pytest.param("openvla", marks=pytest.mark.slow)])
 def test_decoding_benchmark_saves_every_variant_side_by_side(tmp_path, policy):
     assert bench_decoding.main(["--policy", policy, "--steps", "2", "--warmup", "0", "--best-of", "1,4", "--save",
                           "--out", str(tmp_path)]) == 0
@@ -162,7 +176,7 @@ def test_decoding_benchmark_saves_every_variant_side_by_side(tmp_path, policy):
     assert record["ratios"]["scale/greedy"] == pytest.approx(variants["scale"]["median_s"] / variants["greedy"]["median_s"])
 
 
-@pytest.mark.parametrize("arguments", [["--policy", "spatialvla", "--tokens", "8"], ["--policy", "openvla"],
+@pytest.mark.parametrize("arguments", [["--policy", "spatialvla", "--tokens", "8"], ["--policy", "octo"],
                                        ["--policy", "pi0fast", "--steps", "0"],
                                        ["--policy", "pi0fast", "--methods", "greedy,beam"],
                                        ["--policy", "pi0fast", "--best-of", "2,x"]])

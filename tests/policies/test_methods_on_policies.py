@@ -1,6 +1,8 @@
-"""Every decoding method does what it says on the real (tiny) SpatialVLA and π0-FAST adapters."""
+"""Every decoding method does what it says on the real (tiny) SpatialVLA, π0-FAST and OpenVLA adapters."""
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 import pytest
@@ -9,10 +11,10 @@ import policies
 from simpler_scale.core.types import Observation
 from simpler_scale.evaluation.config import build_run_method, resolve
 
-STEPS = {"spatialvla": 6, "pi0fast": 16}  # π0-FAST calls its model every 4th step: 4 calls
+STEPS = {"spatialvla": 6, "pi0fast": 16, "openvla": 6}  # π0-FAST calls its model every 4th step: 4 calls
 
 
-@pytest.fixture(scope="module", params=["spatialvla", "pi0fast"])
+@pytest.fixture(scope="module", params=["spatialvla", "pi0fast", "openvla"])
 def tiny(request):
     return request.param, policies.load(request.param, "tiny")
 
@@ -38,7 +40,8 @@ def rollout(name, policy, method_name, seed=0, **overrides):
         actions.append(step.actions[0])
         if step.traces[0] is not None:
             traces.append(step.traces[0])
-    return np.array(actions), traces, config["decoding"]["sampled_positions"]
+    sampled = config["decoding"]["sampled_positions"]  # None (OpenVLA): every position
+    return np.array(actions), traces, math.inf if sampled is None else sampled
 
 
 def tokens(traces):
@@ -96,7 +99,8 @@ def test_sampling_methods_stay_in_each_position_slice(tiny, method):
     name, policy = tiny
     _, traces, sampled = rollout(name, policy, method)
     slices = {"spatialvla": lambda k: policy.predictor.processor.action_tokenizer.slice_for(k),
-              "pi0fast": lambda k: policy.predictor.fast_slice}[name]
+              "pi0fast": lambda k: policy.predictor.fast_slice,
+              "openvla": lambda k: policy.predictor.processor.action_slice}[name]
     for trace in traces:
         for token in trace.tokens:
             if token.position < sampled:
