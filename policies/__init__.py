@@ -26,6 +26,7 @@ POLICIES = {
     "pi0fast": "policies.pi0fast",
     "openvla": "policies.openvla",
     "scripted": "policies.scripted",
+    "remote": "policies.remote",
 }
 
 

@@ -40,7 +40,7 @@ from simpler_scale.evaluation.exits import (
 )
 
 REPO = Path(__file__).resolve().parents[1]
-ENTRY_POINTS = ("run", "sweep", "compare", "analyze", "convert", "train", "demos", "bench")
+ENTRY_POINTS = ("run", "sweep", "compare", "analyze", "convert", "train", "demos", "serve", "bench")
 
 # (id, module, argv ({tmp}: a fresh empty folder), text the error line holds)
 CASES = [
@@ -58,6 +58,16 @@ CASES = [
      "--steps must be >= 1, got 0"),
     ("demos-unknown-task", "simpler_scale.demos", ["--out", "{tmp}/demos", "--tasks", "teapot"],
      "unknown task 'teapot'"),
+    ("serve-max-batch-0", "simpler_scale.serve", ["--policy", "spatialvla", "--checkpoint", "tiny", "--max-batch", "0"],
+     "--max-batch takes an integer >= 1"),
+    ("serve-unknown-method", "simpler_scale.serve", ["--policy", "spatialvla", "--checkpoint", "tiny", "--method",
+                                                     "beam"], "unknown method 'beam'"),
+    ("run-remote-not-a-url", "simpler_scale.run", ["--policy", "remote", "--checkpoint", "http://x", "--tasks",
+                                                   "carrot", "--episodes", "0", "--out", "{tmp}/remote"],
+     "policy 'remote' takes --checkpoint ws://HOST:PORT"),
+    ("run-remote-refused", "simpler_scale.run", ["--policy", "remote", "--checkpoint", "ws://127.0.0.1:9", "--tasks",
+                                                 "carrot", "--episodes", "0", "--out", "{tmp}/refused",
+                                                 "--no-progress"], "no policy server at ws://127.0.0.1:9"),
     ("bench-unknown-benchmark", "simpler_scale.bench", ["nosuch"], "unknown benchmark 'nosuch'"),
     ("bench-decoding-steps", "simpler_scale.bench", ["decoding", "--policy", "spatialvla", "--steps", "-1"],
      "--steps and --tokens must be >= 1"),

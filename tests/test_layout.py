@@ -2,8 +2,9 @@
 
     core → torch, numpy            envs, policies → core (never each other)      results → core
     evaluation, imitation → core, results, envs, policies      analysis → results (never torch)
-    entry points (run, sweep, compare, analyze, convert, demos, train, bench) → anything; nothing imports them (bench
-    may import bench)
+    serving → core, policies (the policy server: no envs, no evaluation loop)
+    entry points (run, sweep, compare, analyze, convert, demos, train, serve, bench) → anything; nothing imports them
+    (bench may import bench)
 
 Also: no import circle among the project's modules (module-level imports), and a function-local import of a
 non-stdlib module only where a comment on its line, or on the line above, says why it is deferred.
@@ -23,7 +24,7 @@ import pytest
 REPO = Path(__file__).resolve().parents[1]
 ROOTS = ("simpler_scale", "envs", "policies")
 ENTRY_POINTS = {f"simpler_scale.{name}" for name in ("run", "sweep", "compare", "analyze", "convert", "demos", "train",
-                                                     "bench")}
+                                                     "serve", "bench")}
 MAY_IMPORT = {
     "simpler_scale": set(),  # the root package: importing any subpackage runs it
     "simpler_scale.core": {"simpler_scale.core"},
@@ -35,6 +36,7 @@ MAY_IMPORT = {
     "simpler_scale.imitation": {"simpler_scale.core", "simpler_scale.results", "envs", "policies",
                                 "simpler_scale.imitation"},
     "simpler_scale.analysis": {"simpler_scale.results", "simpler_scale.analysis"},
+    "simpler_scale.serving": {"simpler_scale.core", "policies", "simpler_scale.serving"},
 }
 """Layer → the project layers its modules may import (the root package ``simpler_scale`` may be imported by all)."""
 CORE_THIRD_PARTY = {"torch", "numpy"}
@@ -205,7 +207,7 @@ def modules() -> dict[str, tuple[Path, list[Import]]]:
 
 
 def test_every_module_is_in_a_layer(modules):
-    problems = [f"{path.relative_to(REPO)}: {name} is in no layer (core, results, evaluation, analysis, or an entry "
+    problems = [f"{path.relative_to(REPO)}: {name} is in no layer (core, results, evaluation, analysis, serving, or an entry "
                 f"point: {', '.join(sorted(ENTRY_POINTS))})" for name, (path, _) in modules.items() if layer(name) is None]
     assert not problems, report(problems, "modules outside the layout")
 
@@ -248,7 +250,8 @@ def test_nothing_outside_the_tests_imports_them():
     assert not problems, report(problems, "imports of the tests outside them")
 
 
-KNOWN = {"simpler_scale.core.methods", "simpler_scale.results.folder", "simpler_scale.run",
+KNOWN = {"simpler_scale.core.methods", "simpler_scale.results.folder", "simpler_scale.run", "simpler_scale.serve",
+         "simpler_scale.serving.server", "policies.remote.wire",
          "simpler_scale.bench.bench_steps",
          "simpler_scale.bench.bench_decoding", "envs.tasks", "policies.checkpoints", "simpler_scale.evaluation.config"}
 
@@ -271,6 +274,16 @@ KNOWN = {"simpler_scale.core.methods", "simpler_scale.results.folder", "simpler_
     ("simpler_scale.sweep", "from simpler_scale.run import main", ["nothing imports an entry point (simpler_scale.run)"]),
     ("simpler_scale.sweep", "import envs, policies, ray\nfrom simpler_scale.evaluation import config", []),
     ("simpler_scale.bench.bench_decoding", "from simpler_scale.bench import bench_steps", []),
+    ("simpler_scale.serving.server", "from policies.remote.wire import packb\nfrom simpler_scale.core import methods",
+     []),
+    ("simpler_scale.serving.server", "from simpler_scale.evaluation import config",
+     ["simpler_scale.serving may import policies, simpler_scale.core; not simpler_scale.evaluation"]),
+    ("simpler_scale.serving.server", "import envs", ["simpler_scale.serving may import policies, simpler_scale.core; "
+                                                      "not envs"]),
+    ("policies.remote.wire", "from simpler_scale.serving import server",
+     ["policies may import simpler_scale.core; not simpler_scale.serving"]),
+    ("simpler_scale.serving.server", "from simpler_scale.serve import main",
+     ["nothing imports an entry point (simpler_scale.serve)"]),
     ("simpler_scale.bench.bench_decoding", "from . import bench_steps", []),
     ("simpler_scale.core.methods", "if TYPE_CHECKING:\n    import yaml\nelse:\n    import pydantic",
      ["core imports only torch, numpy and the standard library, not yaml",

@@ -154,7 +154,8 @@ def test_the_installed_wheel_imports_and_reads_its_configs(wheel, tmp_path):
                           text=True, timeout=120)
     assert done.returncode == 0, f"importing from the wheel failed:\n{done.stderr}"
     found = json.loads(done.stdout.strip().splitlines()[-1])
-    assert found["policies"] == ["openvla", "pi0fast", "scripted", "spatialvla"]
+    assert found["policies"] == sorted(p.stem for p in (REPO / "configs").glob("*.yaml") if p.stem != "defaults")
+    assert {"pi0fast", "remote", "scripted", "spatialvla"} <= set(found["policies"])
     assert found["resolved"] == "scripted"
     assert found["architecture"] == ["config", "published_total_bytes"]
     assert Path(found["configs"]).is_relative_to(site)

@@ -24,7 +24,7 @@ def run_cli(*args: str, cwd: Path | None = None, timeout: float = 600) -> subpro
 
 
 @pytest.mark.parametrize(("args", "expected"), [
-    (["--policy", "nope"], "invalid choice: 'nope' (choose from 'openvla', 'pi0fast', 'scripted', 'spatialvla')"),
+    (["--policy", "nope"], "invalid choice: 'nope' (choose from 'openvla', 'pi0fast', 'remote', 'scripted', 'spatialvla')"),
     (["--policy", "pi0fast"], "has no official checkpoint to default to"),
 ])
 def test_user_mistakes_exit_2_with_the_valid_choices(args, expected, tmp_path):

@@ -41,7 +41,7 @@ def write_sweep(tmp_path: Path, data) -> Path:
     ({**GOOD, "runs": [{"policy": "spatialvla", "method": ["greedy"]}]}, "unknown key 'runs.0.method'"),
     ({k: v for k, v in GOOD.items() if k != "runs"}, "key 'runs' is required"),
     ({**GOOD, "runs": [{"policy": "octo", "methods": ["greedy"]}]},
-     "key 'runs.0.policy': unknown policy 'octo'; choose from openvla, pi0fast, scripted, spatialvla"),
+     "key 'runs.0.policy': unknown policy 'octo'; choose from openvla, pi0fast, remote, scripted, spatialvla"),
     ({**GOOD, "seeds": ["a"]}, "key 'seeds.0'"),
     ({**GOOD, "runs": [{"policy": "spatialvla", "methods": []}]}, "key 'runs.0.methods'"),
     ({**GOOD, "runs": [{"policy": "spatialvla", "methods": ["scale", "scale"]}]}, "lists a method twice"),

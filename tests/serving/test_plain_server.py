@@ -1,0 +1,82 @@
+"""The remote policy against a plain openpi server (a stand-in written here: metadata without the ``scale``
+capability, ``actions`` only): requests go without the ``scale`` map, the traces are None, and any method but greedy
+is refused; a server that sends no reply in time is dropped, never read again."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+
+import numpy as np
+import pytest
+from websockets.asyncio.server import serve
+
+from policies.chunking import ActionQueue, ChunkBroker
+from policies.remote.client import RemotePredictor, ServerError
+from policies.remote.wire import packb, unpackb
+from simpler_scale.core.methods import build_method
+from simpler_scale.core.types import Observation
+
+
+class PlainServer:
+    """openpi's server conventions with a constant chunk; ``silent``: it never answers."""
+
+    def __init__(self, silent: bool = False):
+        self.requests: list[dict] = []
+        self.silent = silent
+        self.port: int | None = None
+        self._loop = asyncio.new_event_loop()
+        self._ready = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    async def _handler(self, connection):
+        await connection.send(packb({"action_horizon": 2}))
+        async for frame in connection:
+            self.requests.append(unpackb(frame))
+            if not self.silent:
+                await connection.send(packb({"actions": np.full((5, 7), 0.25, np.float32)}))
+
+    def _run(self):
+        async def main():
+            self._stop = asyncio.get_running_loop().create_future()
+            async with serve(self._handler, "127.0.0.1", 0) as server:
+                self.port = server.sockets[0].getsockname()[1]
+                self._ready.set()
+                await self._stop
+
+        self._loop.run_until_complete(main())
+
+    def __enter__(self):
+        self._thread.start()
+        assert self._ready.wait(30)
+        return self
+
+    def __exit__(self, *exc_info):
+        self._loop.call_soon_threadsafe(lambda: self._stop.set_result(None))
+        self._thread.join(30)
+
+
+def observation() -> Observation:
+    return Observation(np.zeros((480, 640, 3), np.uint8), "put carrot on plate", np.zeros(7), 1.0, np.zeros(8))
+
+
+def test_a_plain_openpi_server_is_driven_without_scale():
+    with PlainServer() as server:
+        remote = RemotePredictor(f"ws://127.0.0.1:{server.port}")
+        assert not remote.scale and isinstance(remote.new_executor(), ActionQueue)
+        policy = ChunkBroker(remote)
+        policy.reset(1)
+        output = policy.act_batch([observation()], [build_method("greedy")])
+        assert output.traces == [None] and output.actions.shape == (1, 7)
+        assert "scale" not in server.requests[0] and server.requests[0]["prompt"] == "put carrot on plate"
+        with pytest.raises(ServerError, match="offers no SCALE"):
+            remote.predict_chunks([observation()], [build_method("scale")])
+        remote.close()
+
+
+def test_a_reply_that_does_not_come_in_time_drops_the_connection():
+    with PlainServer(silent=True) as server:
+        remote = RemotePredictor(f"ws://127.0.0.1:{server.port}", reply_timeout=0.5)
+        with pytest.raises(ServerError, match=r"sent no reply within 0\.5 s"):
+            remote.predict_chunks([observation()])
+        assert all(connection.closed for connection in remote._connections)
