@@ -31,6 +31,17 @@ def architecture(name: str) -> dict[str, Any]:
 
 
 @contextmanager
+def default_dtype(dtype: torch.dtype) -> Iterator[None]:
+    """Parameters created inside are ``dtype`` (a backbone's ``build_model`` and ``build_full_model`` both build so)."""
+    previous = torch.get_default_dtype()
+    torch.set_default_dtype(dtype)
+    try:
+        yield
+    finally:
+        torch.set_default_dtype(previous)
+
+
+@contextmanager
 def parameters_on_meta() -> Iterator[None]:
     """Every ``nn.Parameter`` registered inside lands on the meta device; buffers are created where they would be.
 

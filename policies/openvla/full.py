@@ -14,11 +14,11 @@ from typing import Any
 import torch
 
 from policies.openvla.configuration import OpenVLAConfig
-from policies.openvla.modeling import OpenVLAModel, default_dtype
+from policies.openvla.modeling import OpenVLAModel
 from policies.openvla.policy import OpenVLAPolicy
 from policies.openvla.processing import OpenVLAProcessor
 from policies.openvla.tiny import IMAGE_PROCESSOR, stand_in_tokenizer
-from policies.random_weights import META, architecture, materialise, parameters_on_meta
+from policies.random_weights import META, architecture, default_dtype, materialise, parameters_on_meta
 
 ARCHITECTURE = "openvla-7b"
 CHECKPOINT = "random-full"

@@ -18,8 +18,7 @@ Facts of the original (``openvla/openvla`` ``prismatic/extern/hf/modeling_prisma
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Sequence
 from pathlib import Path
 
 import torch
@@ -32,6 +31,7 @@ from transformers.initialization import no_init_weights
 from policies.batching import Generation, LeftPadding
 from policies.checkpoints import CheckpointError, weight_files
 from policies.openvla.configuration import OpenVLAConfig, ViTSpec
+from policies.random_weights import default_dtype
 
 LAYER_NORM_EPS = 1e-6  # timm's ViT norm layer: partial(nn.LayerNorm, eps=1e-6)
 
@@ -266,16 +266,6 @@ class OpenVLAModel(nn.Module):
 
 
 # --- construction and loading -----------------------------------------------------------------------------------
-
-
-@contextmanager
-def default_dtype(dtype: torch.dtype) -> Iterator[None]:
-    previous = torch.get_default_dtype()
-    torch.set_default_dtype(dtype)
-    try:
-        yield
-    finally:
-        torch.set_default_dtype(previous)
 
 
 def build_model(config: OpenVLAConfig, device: torch.device | str, dtype: torch.dtype) -> OpenVLAModel:

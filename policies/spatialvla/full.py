@@ -13,9 +13,9 @@ from __future__ import annotations
 import torch
 from tokenizers import AddedToken, Tokenizer, models, normalizers
 
-from policies.random_weights import META, architecture, materialise, parameters_on_meta
+from policies.random_weights import META, architecture, default_dtype, materialise, parameters_on_meta
 from policies.spatialvla.configuration import SpatialVLAConfig
-from policies.spatialvla.modeling import SpatialVLAModel, default_dtype
+from policies.spatialvla.modeling import SpatialVLAModel
 from policies.spatialvla.policy import SpatialVLAPolicy
 from policies.spatialvla.processing import ACTION_TOKEN, DEFAULT_UNNORM_KEY, IMAGE_TOKEN
 from policies.spatialvla.tiny import CHARACTERS, SPACE, SPECIAL_TOKENS, tiny_processor

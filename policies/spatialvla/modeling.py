@@ -17,8 +17,7 @@ Facts of the original implementation this reproduces (SpatialVLA/SpatialVLA ``mo
 
 from __future__ import annotations
 
-from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Sequence
 from pathlib import Path
 
 import torch
@@ -37,6 +36,7 @@ from transformers.models.gemma2.modeling_gemma2 import eager_attention_forward, 
 
 from policies.batching import Generation, LeftPadding
 from policies.checkpoints import CheckpointError, weight_files
+from policies.random_weights import default_dtype
 from policies.spatialvla.configuration import SpatialVLAConfig
 
 ZOE_INPUT_SIZE = 384  # the original resizes the padded image to 384×384 for ZoeDepth
@@ -262,16 +262,6 @@ class SpatialVLAModel(nn.Module):
 
 
 # --- construction and loading -----------------------------------------------------------------------------------
-
-
-@contextmanager
-def default_dtype(dtype: torch.dtype) -> Iterator[None]:
-    previous = torch.get_default_dtype()
-    torch.set_default_dtype(dtype)
-    try:
-        yield
-    finally:
-        torch.set_default_dtype(previous)
 
 
 def build_model(config: SpatialVLAConfig, device: torch.device | str, dtype: torch.dtype) -> SpatialVLAModel:
